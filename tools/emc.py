@@ -1,0 +1,46 @@
+"""Dispatcher behind ./emc. Each verb lives in its own module under tools/ or addon/cli.py."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def _test(argv):
+    """Run the test suite (pytest), passing any extra arguments through."""
+    return subprocess.call([sys.executable, "-m", "pytest", *argv], cwd=ROOT)
+
+
+def _build(argv):
+    """Build the installable extension .zip (bundles SciPy + OpenCV wheels) into dist/."""
+    from tools import build_extension
+
+    return build_extension.main(argv)
+
+
+VERBS = {
+    "test": _test,
+    "build": _build,
+}
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print("usage: ./emc VERB [ARGS]\n\nverbs:")
+        for name, fn in VERBS.items():
+            print(f"  {name:10s} {(fn.__doc__ or '').strip().splitlines()[0]}")
+        return 0
+    verb, rest = argv[0], argv[1:]
+    if verb not in VERBS:
+        print(f"emc: unknown verb {verb!r}; try ./emc --help", file=sys.stderr)
+        return 2
+    return VERBS[verb](rest) or 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
