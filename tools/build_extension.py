@@ -373,9 +373,17 @@ def run_blender_ext(*args: str, check: bool = True) -> subprocess.CompletedProce
     return proc
 
 
-def validate(path: Path) -> str:
-    """Validate a package folder or zip with ``blender_ext.py validate``; return its output."""
-    return run_blender_ext("validate", str(path)).stdout.strip()
+def validate(path: Path, what: str | None = None) -> str:
+    """Validate a package folder or zip with ``blender_ext.py validate``; return its output.
+
+    ``what`` names the thing validated in the error message (default: ``path``).
+    """
+    proc = run_blender_ext("validate", str(path), check=False)
+    if proc.returncode != 0:
+        raise BuildError(f"{what or path} is not a valid Blender extension "
+                         f"(blender_ext validate, exit {proc.returncode}):\n"
+                         + (proc.stdout + proc.stderr).strip())
+    return proc.stdout.strip()
 
 
 # --------------------------------------------------------------------------- build
@@ -422,7 +430,7 @@ def build(out_dir: Path = DIST_DIR, platforms=PLATFORMS, *, split: bool = False,
     staging_root = Path(tempfile.mkdtemp(prefix="extension-", dir=BUILD_DIR))
     try:
         staging = stage_extension(staging_root / manifest["id"], wheels, platforms, root)
-        validate(staging)
+        validate(staging, f"{root / 'blender_manifest.toml'} (with the wheels and platforms filled in)")
         if split:
             before = set(out_dir.glob("*.zip"))
             run_blender_ext("build", "--source-dir", str(staging), "--output-dir", str(out_dir),

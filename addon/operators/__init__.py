@@ -1,0 +1,1 @@
+"""Blender operators (``emc.*``). Each module registers its own classes."""
