@@ -1,0 +1,636 @@
+"""Triangle-mesh kernels on plain arrays.
+
+Every function takes vertices ``V`` (n, 3) float64 and/or faces ``F`` (m, 3) int32 (vertex
+indices, counter-clockwise seen from outside, i.e. normals by the right-hand rule point out)
+and returns arrays aligned with them: per-vertex quantities are (n, ...), per-face (m, ...),
+per-edge (k, ...) in the order of :func:`edges`. Nothing here loops over vertices in Python.
+
+The tracker calls these in its inner loop, so topology-only results (edges, springs, the
+opposite vertices across edges) are cheap to recompute but callers that iterate should compute
+them once per mesh and keep them: the topology never changes during tracking.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components, dijkstra
+
+__all__ = [
+    "MeshError", "icosphere", "edges", "edge_faces", "vertex_adjacency", "face_normals",
+    "face_areas", "vertex_normals", "edge_lengths", "is_watertight", "is_manifold",
+    "euler_characteristic", "structural_springs", "flex_springs", "spring_lengths",
+    "geodesic_distances", "self_intersections", "intersecting_pairs", "remove_unreferenced",
+    "mesh_volume", "bounding_box",
+]
+
+
+class MeshError(ValueError):
+    """A mesh array with the wrong shape or out-of-range indices."""
+
+
+# -- input checks ----------------------------------------------------------------------------
+def _as_V(V) -> np.ndarray:
+    V = np.asarray(V, dtype=np.float64)
+    if V.ndim != 2 or V.shape[1] != 3:
+        raise MeshError(f"vertices must be an (n, 3) array, got shape {V.shape}")
+    return V
+
+
+def _as_F(F, n: int | None = None) -> np.ndarray:
+    F = np.asarray(F)
+    if F.size == 0:
+        return np.zeros((0, 3), dtype=np.int32)
+    if F.ndim != 2 or F.shape[1] != 3:
+        raise MeshError(f"faces must be an (m, 3) array of vertex indices, got shape {F.shape}")
+    if not np.issubdtype(F.dtype, np.integer):
+        raise MeshError(f"faces must hold integer vertex indices, got dtype {F.dtype}")
+    if F.min() < 0 or (n is not None and F.max() >= n):
+        raise MeshError(f"face indices must lie in [0, {n}), got range [{F.min()}, {F.max()}]")
+    return F.astype(np.int32, copy=False)
+
+
+# -- construction ----------------------------------------------------------------------------
+def icosphere(subdivisions: int = 2, radius: float = 1.0):
+    """A geodesic sphere: an icosahedron subdivided ``subdivisions`` times, projected to the sphere.
+
+    Parameters
+    ----------
+    subdivisions : int
+        Number of 1-to-4 subdivisions; gives ``10 * 4**s + 2`` vertices and ``20 * 4**s`` faces
+        (s=5: 10,242 vertices; s=6: 40,962).
+    radius : float
+        Sphere radius.
+
+    Returns
+    -------
+    V : (n, 3) float64
+    F : (m, 3) int32
+        Outward (counter-clockwise) orientation.
+
+    Examples
+    --------
+    >>> V, F = icosphere(1)
+    >>> V.shape, F.shape
+    ((42, 3), (80, 3))
+    """
+    if int(subdivisions) < 0:
+        raise ValueError(f"subdivisions must be >= 0, got {subdivisions}")
+    p = (1.0 + 5 ** 0.5) / 2
+    V = np.array([[-1, p, 0], [1, p, 0], [-1, -p, 0], [1, -p, 0],
+                  [0, -1, p], [0, 1, p], [0, -1, -p], [0, 1, -p],
+                  [p, 0, -1], [p, 0, 1], [-p, 0, -1], [-p, 0, 1]], dtype=np.float64)
+    F = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11],
+                  [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
+                  [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
+                  [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int32)
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    for _ in range(int(subdivisions)):
+        E, inv = _edges_with_inverse(F)
+        mid = V[E[:, 0]] + V[E[:, 1]]
+        mid /= np.linalg.norm(mid, axis=1, keepdims=True)
+        m = len(V) + inv.reshape(-1, 3)          # midpoint index of face edges (0-1, 1-2, 2-0)
+        a, b, c = F[:, 0], F[:, 1], F[:, 2]
+        ab, bc, ca = m[:, 0], m[:, 1], m[:, 2]
+        F = np.concatenate([np.stack([a, ab, ca], 1), np.stack([b, bc, ab], 1),
+                            np.stack([c, ca, bc], 1), np.stack([ab, bc, ca], 1)]).astype(np.int32)
+        V = np.vstack([V, mid])
+    return V * float(radius), F
+
+
+# -- topology --------------------------------------------------------------------------------
+def _half_edges(F: np.ndarray):
+    """Directed face edges (3m, 2) in the order face 0 edges (0-1, 1-2, 2-0), face 1, ..."""
+    return np.stack([F, np.roll(F, -1, axis=1)], axis=2).reshape(-1, 2)
+
+
+def _edges_with_inverse(F: np.ndarray):
+    he = _half_edges(F).astype(np.int64)
+    lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
+    n = int(hi.max()) + 1 if hi.size else 1
+    key, inv = np.unique(lo * n + hi, return_inverse=True)
+    E = np.stack([key // n, key % n], axis=1).astype(np.int32)
+    return E, inv.ravel()
+
+
+def edges(F) -> np.ndarray:
+    """Unique undirected edges.
+
+    Parameters
+    ----------
+    F : (m, 3) int array
+
+    Returns
+    -------
+    (k, 2) int32
+        Each edge once, as ``(i, j)`` with ``i < j``, sorted lexicographically. A closed
+        manifold mesh has ``k = 3m / 2``.
+    """
+    F = _as_F(F)
+    if len(F) == 0:
+        return np.zeros((0, 2), dtype=np.int32)
+    return _edges_with_inverse(F)[0]
+
+
+def edge_faces(F):
+    """Edges and the faces on each side of them.
+
+    Returns
+    -------
+    E : (k, 2) int32
+        As :func:`edges`.
+    faces : (k, 2) int32
+        The first two faces that use each edge (-1 where there is none: a boundary edge has one).
+    opposite : (k, 2) int32
+        The vertex of each of those faces that is not on the edge (-1 where no face).
+    counts : (k,) int
+        How many faces use each edge (2 on a closed manifold; 1 on a boundary; >2 non-manifold).
+    """
+    F = _as_F(F)
+    E, inv = _edges_with_inverse(F)
+    k = len(E)
+    counts = np.bincount(inv, minlength=k)
+    order = np.argsort(inv, kind="stable")
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    faces = np.full((k, 2), -1, dtype=np.int32)
+    opposite = np.full((k, 2), -1, dtype=np.int32)
+    he_face = np.repeat(np.arange(len(F), dtype=np.int32), 3)
+    he_opp = F[:, [2, 0, 1]].ravel()              # vertex opposite half-edge (0-1, 1-2, 2-0)
+    for slot in (0, 1):
+        has = counts > slot
+        idx = order[start[has] + slot]
+        faces[has, slot] = he_face[idx]
+        opposite[has, slot] = he_opp[idx]
+    return E, faces, opposite, counts
+
+
+def vertex_adjacency(F, n: int | None = None) -> sp.csr_matrix:
+    """Symmetric vertex adjacency of the edge graph.
+
+    Parameters
+    ----------
+    F : (m, 3) int array
+    n : int, optional
+        Number of vertices (default ``F.max() + 1``).
+
+    Returns
+    -------
+    (n, n) scipy.sparse.csr_matrix of int8
+        1 where two vertices share an edge.
+    """
+    F = _as_F(F, n)
+    n = int(F.max()) + 1 if n is None else int(n)
+    E = edges(F)
+    A = sp.coo_matrix((np.ones(2 * len(E), dtype=np.int8),
+                       (np.concatenate([E[:, 0], E[:, 1]]), np.concatenate([E[:, 1], E[:, 0]]))),
+                      shape=(n, n))
+    return A.tocsr()
+
+
+def structural_springs(F) -> np.ndarray:
+    """Structural springs of the spring-mass smoothness model (paper Fig. 3): the mesh edges.
+
+    Returns
+    -------
+    (k, 2) int32
+        Same as :func:`edges`.
+    """
+    return edges(F)
+
+
+def flex_springs(F) -> np.ndarray:
+    """Flex ("bending") springs: the two vertices opposite each interior edge.
+
+    For an edge shared by faces ``(a, b, c)`` and ``(b, a, d)`` the flex spring joins ``c`` and
+    ``d``; it resists folding about the edge and so keeps the local curvature (paper Fig. 3).
+    Boundary and non-manifold edges (not exactly two faces) get no flex spring.
+
+    Returns
+    -------
+    (k', 2) int32
+        One row per interior edge, in the order of :func:`edges` restricted to interior edges,
+        each pair sorted ``(min, max)``. Pairs that coincide with an edge (tetrahedral corners)
+        are kept; duplicates are not removed.
+    """
+    E, faces, opp, counts = edge_faces(F)
+    S = opp[counts == 2]
+    return np.sort(S, axis=1).astype(np.int32)
+
+
+def spring_lengths(V, springs) -> np.ndarray:
+    """Lengths of springs (or edges) ``springs`` (k, 2) in the current pose ``V``: the natural
+    lengths ``l_{v,vj}`` of Eq. (6) when evaluated on the rest shape.
+
+    Returns
+    -------
+    (k,) float64
+    """
+    V = _as_V(V)
+    S = np.asarray(springs, dtype=np.int64).reshape(-1, 2)
+    return np.linalg.norm(V[S[:, 1]] - V[S[:, 0]], axis=1)
+
+
+def edge_lengths(V, F) -> np.ndarray:
+    """Lengths (k,) of the edges of :func:`edges` ``(F)``."""
+    return spring_lengths(V, edges(F))
+
+
+# -- geometry --------------------------------------------------------------------------------
+def _face_cross(V, F):
+    a = V[F[:, 0]]
+    return np.cross(V[F[:, 1]] - a, V[F[:, 2]] - a)
+
+
+def face_normals(V, F) -> np.ndarray:
+    """Unit face normals (m, 3), right-hand rule; zero for degenerate faces."""
+    V = _as_V(V)
+    F = _as_F(F, len(V))
+    c = _face_cross(V, F)
+    norm = np.linalg.norm(c, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(norm > 0, c / norm, 0.0)
+
+
+def face_areas(V, F) -> np.ndarray:
+    """Face areas (m,), in squared world units."""
+    V = _as_V(V)
+    F = _as_F(F, len(V))
+    return 0.5 * np.linalg.norm(_face_cross(V, F), axis=1)
+
+
+def vertex_normals(V, F) -> np.ndarray:
+    """Area-weighted unit vertex normals (n, 3).
+
+    Each vertex gets the sum of its faces' normals weighted by face area (the sum of the
+    unnormalised cross products), normalised. Unreferenced vertices and vertices whose faces
+    cancel get a zero normal.
+    """
+    V = _as_V(V)
+    F = _as_F(F, len(V))
+    c = _face_cross(V, F)
+    n = len(V)
+    idx = F.ravel()
+    N = np.stack([np.bincount(idx, weights=np.repeat(c[:, k], 3), minlength=n) for k in range(3)], 1)
+    norm = np.linalg.norm(N, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(norm > 0, N / norm, 0.0)
+
+
+def mesh_volume(V, F) -> float:
+    """Signed enclosed volume by the divergence theorem, ``sum(a . (b x c)) / 6``.
+
+    Positive for a closed mesh with outward (counter-clockwise) faces; meaningful only for
+    closed meshes.
+    """
+    V = _as_V(V)
+    F = _as_F(F, len(V))
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    return float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
+
+
+def bounding_box(V):
+    """Axis-aligned bounding box: ``(lo (3,), hi (3,))``."""
+    V = _as_V(V)
+    if len(V) == 0:
+        raise MeshError("bounding box of an empty vertex array")
+    return V.min(axis=0), V.max(axis=0)
+
+
+def remove_unreferenced(V, F):
+    """Drop vertices no face uses.
+
+    Returns
+    -------
+    V2 : (n2, 3) float64
+    F2 : (m, 3) int32
+        Faces reindexed into ``V2``.
+    kept : (n2,) int
+        Index in ``V`` of each vertex of ``V2`` (``V2 = V[kept]``).
+    """
+    V = _as_V(V)
+    F = _as_F(F, len(V))
+    kept = np.unique(F)
+    remap = np.full(len(V), -1, dtype=np.int64)
+    remap[kept] = np.arange(len(kept))
+    return V[kept], remap[F].astype(np.int32), kept
+
+
+# -- topology checks -------------------------------------------------------------------------
+def is_watertight(F) -> bool:
+    """True when every edge is shared by exactly two faces (no boundary, no non-manifold edge)."""
+    F = _as_F(F)
+    if len(F) == 0:
+        return False
+    _, inv = _edges_with_inverse(F)
+    return bool(np.all(np.bincount(inv) == 2))
+
+
+def is_manifold(F, allow_boundary: bool = False) -> bool:
+    """True for an oriented 2-manifold triangle mesh.
+
+    Checks, all vectorised:
+
+    * every edge is shared by exactly two faces (or one or two with ``allow_boundary``);
+    * the orientation is consistent: no directed edge ``i -> j`` is used by two faces;
+    * no degenerate face (a repeated vertex);
+    * every vertex's faces form a single fan (its link is one cycle, or one path on a
+      boundary), i.e. no two surface sheets pinch at a vertex.
+
+    Parameters
+    ----------
+    F : (m, 3) int array
+    allow_boundary : bool
+        Accept open meshes (edges with one face). Default False: the mesh must be closed, as
+        the tracker's elastic mesh is.
+    """
+    F = _as_F(F)
+    if len(F) == 0:
+        return False
+    if np.any((F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 2] == F[:, 0])):
+        return False
+    E, inv = _edges_with_inverse(F)
+    counts = np.bincount(inv, minlength=len(E))
+    if np.any(counts > 2) or (not allow_boundary and np.any(counts < 2)):
+        return False
+    he = _half_edges(F).astype(np.int64)
+    n = int(F.max()) + 1
+    if len(np.unique(he[:, 0] * n + he[:, 1])) != len(he):
+        return False
+    # Corner graph: corner (f, local k) of vertex F[f, k]; two corners of the same vertex are
+    # joined when their faces share an edge through that vertex. One component per vertex
+    # <=> every vertex link is connected (a single fan).
+    order = np.argsort(inv, kind="stable")
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    two = counts == 2
+    h1, h2 = order[start[two]], order[start[two] + 1]     # the two half-edges of each edge
+    f1, k1 = h1 // 3, h1 % 3
+    f2, k2 = h2 // 3, h2 % 3
+    # half-edge (f, k) goes from local corner k to local corner (k+1)%3; its twin runs backwards
+    c1a, c1b = f1 * 3 + k1, f1 * 3 + (k1 + 1) % 3
+    c2a, c2b = f2 * 3 + (k2 + 1) % 3, f2 * 3 + k2          # same vertices as c1a, c1b
+    rows = np.concatenate([c1a, c1b])
+    cols = np.concatenate([c2a, c2b])
+    G = sp.coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(3 * len(F),) * 2)
+    ncomp, _ = connected_components(G, directed=False)
+    return bool(ncomp == len(np.unique(F)))
+
+
+def euler_characteristic(F, n: int | None = None) -> int:
+    """``V - E + F``; 2 for a closed genus-0 surface.
+
+    ``n`` is the vertex count (default: the number of distinct vertices the faces use).
+    """
+    F = _as_F(F)
+    nv = len(np.unique(F)) if n is None else int(n)
+    return int(nv - len(edges(F)) + len(F))
+
+
+# -- geodesics -------------------------------------------------------------------------------
+def _unfolded_diagonals(V, F):
+    """Shortcuts across each interior edge: the straight line between the two opposite
+    vertices in the plane of the two faces unfolded about the edge, where it stays inside the
+    unfolded pair (convex quad). Each is the length of a real path on the surface."""
+    E, faces, opp, counts = edge_faces(F)
+    keep = (counts == 2)
+    E, opp = E[keep], opp[keep]
+    a, b = V[E[:, 0]], V[E[:, 1]]
+    c, d = V[opp[:, 0]], V[opp[:, 1]]
+    e = b - a
+    L = np.linalg.norm(e, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = e / L[:, None]
+        xc = np.einsum("ij,ij->i", c - a, u)
+        xd = np.einsum("ij,ij->i", d - a, u)
+        yc = np.linalg.norm(c - a - xc[:, None] * u, axis=1)
+        yd = np.linalg.norm(d - a - xd[:, None] * u, axis=1)
+        length = np.hypot(xc - xd, yc + yd)
+        x0 = xc + (xd - xc) * yc / (yc + yd)      # where the unfolded segment crosses the edge
+    ok = (L > 0) & (yc > 0) & (yd > 0) & (x0 > 0) & (x0 < L)
+    return opp[ok], length[ok]
+
+
+def geodesic_distances(V, F, sources, max_distance: float | None = None,
+                       method: str = "unfolded", sparse: bool = False, chunk: int = 256):
+    """Approximate geodesic distances from ``sources`` by Dijkstra on a graph of surface paths.
+
+    This is a graph approximation, not an exact polyhedral geodesic: every graph edge is the
+    length of a real path on the mesh surface, so the result is an **upper bound** of the
+    true geodesic distance on the polyhedral surface. Two graphs are offered:
+
+    * ``"edges"``: the mesh edges weighted by their lengths. On a regular triangulation a
+      path in a direction between two edge directions is up to 2/sqrt(3) (15%) too long.
+    * ``"unfolded"`` (default): the edges plus, across every interior edge, the straight line
+      between the two opposite vertices in the unfolded plane of the two faces (where that
+      line crosses the edge). Directions are then 30 degrees apart and the worst-case excess
+      on a regular triangulation drops to about 3.5%.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int32
+    sources : int or (s,) int array
+        Source vertex indices.
+    max_distance : float, optional
+        Stop the search at this distance (world units); farther vertices get ``inf`` (or no
+        entry when ``sparse``). Makes many-source queries with a small radius cheap.
+    method : {"unfolded", "edges"}
+    sparse : bool
+        Return a ``scipy.sparse.csr_matrix`` (s, n) holding only the reached vertices
+        (recommended with ``max_distance`` on big meshes). Note: the source's own distance is 0
+        and so is not stored; read ``D[i, sources[i]]`` as 0 (use ``D.getrow(i).indices`` plus
+        the source itself for the neighbourhood).
+    chunk : int
+        Sources per Dijkstra call (bounds memory to ``chunk * n`` floats).
+
+    Returns
+    -------
+    (s, n) float64 ndarray, or csr_matrix when ``sparse``
+        Distances in world units; ``inf`` where unreachable or beyond ``max_distance``.
+    """
+    V = _as_V(V)
+    F = _as_F(F, len(V))
+    n = len(V)
+    src = np.atleast_1d(np.asarray(sources, dtype=np.int64))
+    if src.size and (src.min() < 0 or src.max() >= n):
+        raise MeshError(f"source vertex indices must lie in [0, {n})")
+    E = edges(F)
+    w = np.linalg.norm(V[E[:, 1]] - V[E[:, 0]], axis=1)
+    if method == "unfolded":
+        D2, w2 = _unfolded_diagonals(V, F)
+        E = np.vstack([E, D2])
+        w = np.concatenate([w, w2])
+    elif method != "edges":
+        raise ValueError(f"method must be 'unfolded' or 'edges', got {method!r}")
+    # csgraph treats explicit zeros as missing edges; keep zero-length edges as tiny weights
+    w = np.maximum(w, np.finfo(np.float64).tiny)
+    G = _min_duplicates(E, w, n)   # a coo->csr build would sum duplicate pairs
+    limit = np.inf if max_distance is None else float(max_distance)
+    if not sparse:
+        return dijkstra(G, directed=False, indices=src, limit=limit)
+    blocks = []
+    for s0 in range(0, len(src), max(1, int(chunk))):
+        D = dijkstra(G, directed=False, indices=src[s0:s0 + chunk], limit=limit)
+        D[~np.isfinite(D)] = 0.0
+        blocks.append(sp.csr_matrix(D))
+    return sp.vstack(blocks, format="csr") if blocks else sp.csr_matrix((0, n))
+
+
+def _min_duplicates(E, w, n):
+    """Symmetric csr graph with the minimum weight where a vertex pair appears twice."""
+    lo, hi = np.minimum(E[:, 0], E[:, 1]).astype(np.int64), np.maximum(E[:, 0], E[:, 1]).astype(np.int64)
+    key = lo * n + hi
+    order = np.lexsort((w, key))
+    key, w = key[order], w[order]
+    first = np.concatenate([[True], key[1:] != key[:-1]])
+    key, w = key[first], w[first]
+    i, j = key // n, key % n
+    return sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
+                         shape=(n, n))
+
+
+# -- self-intersections ----------------------------------------------------------------------
+def _pairs_in_cells(cell_ids, tri_ids):
+    """All pairs of triangles listed in the same cell; inputs are flat (cell, triangle) entries."""
+    order = np.argsort(cell_ids, kind="stable")
+    cell_ids, tri_ids = cell_ids[order], tri_ids[order]
+    bounds = np.flatnonzero(np.diff(cell_ids)) + 1
+    start = np.concatenate([[0], bounds])
+    stop = np.concatenate([bounds, [len(cell_ids)]])
+    cnt = stop - start
+    pos = np.arange(len(cell_ids))
+    group_stop = np.repeat(stop, cnt)
+    n_after = group_stop - pos - 1                   # partners after each entry in its cell
+    total = int(n_after.sum())
+    if total == 0:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, e
+    first = np.repeat(pos, n_after)
+    offs = np.arange(total) - np.repeat(np.cumsum(n_after) - n_after, n_after)
+    second = first + 1 + offs
+    return tri_ids[first], tri_ids[second], cell_ids[first]
+
+
+def _orient(a, b, c, d):
+    """Signed volume (times 6) of tetrahedra (a, b, c, d), rows."""
+    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a)
+
+
+def _segments_hit_triangles(p, q, a, b, c):
+    """Does segment p-q cross triangle abc (rows)? Proper crossing of the plane (strict), the
+    line passing inside or on the triangle's boundary."""
+    sp_ = _orient(a, b, c, p)
+    sq = _orient(a, b, c, q)
+    cross = (sp_ * sq) < 0
+    s1 = _orient(p, q, a, b)
+    s2 = _orient(p, q, b, c)
+    s3 = _orient(p, q, c, a)
+    inside = ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
+    return cross & inside
+
+
+def _tri_tri_intersect(A, B):
+    """Vectorised triangle-triangle test for (p, 3, 3) stacks A and B.
+
+    Two non-coplanar triangles intersect iff an edge of one crosses the other (the ends of
+    their intersection segment lie on their edges). A plane-side rejection (Moller 1997) runs
+    first. Exactly coplanar pairs are reported as not intersecting.
+    """
+    nA = np.cross(A[:, 1] - A[:, 0], A[:, 2] - A[:, 0])
+    dB = np.einsum("ij,ikj->ik", nA, B - A[:, :1])      # B's vertices vs A's plane
+    nB = np.cross(B[:, 1] - B[:, 0], B[:, 2] - B[:, 0])
+    dA = np.einsum("ij,ikj->ik", nB, A - B[:, :1])
+    cand = ~(np.all(dB > 0, 1) | np.all(dB < 0, 1) | np.all(dA > 0, 1) | np.all(dA < 0, 1))
+    hit = np.zeros(len(A), dtype=bool)
+    idx = np.flatnonzero(cand)
+    if idx.size == 0:
+        return hit
+    a, b = A[idx], B[idx]
+    h = np.zeros(len(idx), dtype=bool)
+    for T, S in ((a, b), (b, a)):
+        for i, j in ((0, 1), (1, 2), (2, 0)):
+            h |= _segments_hit_triangles(S[:, i], S[:, j], T[:, 0], T[:, 1], T[:, 2])
+    hit[idx] = h
+    return hit
+
+
+def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_000) -> np.ndarray:
+    """Pairs of faces that intersect, excluding pairs that share a vertex.
+
+    Broad phase: a uniform grid whose cell is the median face bounding-box extent; each face
+    is listed in every cell its box overlaps, and a pair is tested only in the cell holding the
+    low corner of the two boxes' overlap (so each pair once, and only if the boxes overlap).
+    Narrow phase: :func:`_tri_tri_intersect` (plane-side rejection, then the six
+    edge-triangle crossing tests), vectorised in chunks.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int32
+    cell_size : float, optional
+        Grid cell edge (world units); default the median of the faces' largest box extents.
+    chunk : int
+        Candidate pairs per narrow-phase batch (memory bound).
+
+    Returns
+    -------
+    (p, 2) int64
+        Face index pairs ``(i, j)``, ``i < j``.
+    """
+    V = _as_V(V)
+    F = _as_F(F, len(V))
+    if len(F) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    T = V[F]                                        # (m, 3, 3)
+    lo, hi = T.min(axis=1), T.max(axis=1)
+    if cell_size is None:
+        ext = (hi - lo).max(axis=1)
+        cell_size = float(np.median(ext)) if np.median(ext) > 0 else float(ext.max() or 1.0)
+    origin = lo.min(axis=0)
+    ilo = np.floor((lo - origin) / cell_size).astype(np.int64)
+    ihi = np.floor((hi - origin) / cell_size).astype(np.int64)
+    dims = ihi.max(axis=0) + 1
+    span = ihi - ilo + 1
+    ncell = span.prod(axis=1)
+    tri = np.repeat(np.arange(len(F)), ncell)
+    # enumerate each face's covered cells
+    k = np.arange(int(ncell.sum())) - np.repeat(np.cumsum(ncell) - ncell, ncell)
+    sx, sy = span[tri, 0], span[tri, 1]
+    cx = ilo[tri, 0] + k % sx
+    cy = ilo[tri, 1] + (k // sx) % sy
+    cz = ilo[tri, 2] + k // (sx * sy)
+    cell = (cz * dims[1] + cy) * dims[0] + cx
+    i, j, c = _pairs_in_cells(cell, tri)
+    # keep each pair only in the cell of its overlap's low corner; drops non-overlapping boxes
+    olo = np.maximum(ilo[i], ilo[j])
+    ohi = np.minimum(hi[i], hi[j])
+    overlap = np.all(np.maximum(lo[i], lo[j]) <= ohi, axis=1)
+    home = (olo[:, 2] * dims[1] + olo[:, 1]) * dims[0] + olo[:, 0]
+    keep = overlap & (home == c)
+    i, j = i[keep], j[keep]
+    # exclude pairs that share a vertex
+    Fi, Fj = F[i], F[j]
+    share = np.zeros(len(i), dtype=bool)
+    for a in range(3):
+        for b in range(3):
+            share |= Fi[:, a] == Fj[:, b]
+    i, j = i[~share], j[~share]
+    out = []
+    for s in range(0, len(i), chunk):
+        ii, jj = i[s:s + chunk], j[s:s + chunk]
+        h = _tri_tri_intersect(T[ii], T[jj])
+        out.append(np.stack([ii[h], jj[h]], axis=1))
+    P = np.concatenate(out) if out else np.zeros((0, 2), dtype=np.int64)
+    return np.sort(P, axis=1).astype(np.int64)
+
+
+def self_intersections(V, F, **kwargs) -> int:
+    """Number of intersecting face pairs that do not share a vertex.
+
+    See :func:`intersecting_pairs` for the method and options. 0 for a clean mesh.
+
+    Examples
+    --------
+    >>> V, F = icosphere(2)
+    >>> self_intersections(V, F)
+    0
+    """
+    return int(len(intersecting_pairs(V, F, **kwargs)))

@@ -1,0 +1,175 @@
+import numpy as np
+import pytest
+
+from elastic_mesh_capture.core import mesh as M
+
+
+def _cube():
+    V = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=np.float64)
+    # vertex index = 4x + 2y + z; outward counter-clockwise faces
+    F = np.array([[0, 1, 3], [0, 3, 2],       # x = 0
+                  [4, 6, 7], [4, 7, 5],       # x = 1
+                  [0, 4, 5], [0, 5, 1],       # y = 0
+                  [2, 3, 7], [2, 7, 6],       # y = 1
+                  [0, 2, 6], [0, 6, 4],       # z = 0
+                  [1, 5, 7], [1, 7, 3]],      # z = 1
+                 dtype=np.int32)
+    return V, F
+
+
+def test_icosphere_counts_and_radius():
+    for s in range(4):
+        V, F = M.icosphere(s, radius=2.0)
+        assert V.shape == (10 * 4 ** s + 2, 3) and F.shape == (20 * 4 ** s, 3)
+        assert F.dtype == np.int32
+        np.testing.assert_allclose(np.linalg.norm(V, axis=1), 2.0)
+        assert M.euler_characteristic(F) == 2
+        assert len(M.edges(F)) == 3 * len(F) // 2
+
+
+def test_edges_unique_sorted():
+    V, F = M.icosphere(2)
+    E = M.edges(F)
+    assert E.dtype == np.int32 and np.all(E[:, 0] < E[:, 1])
+    assert len(np.unique(E, axis=0)) == len(E)
+    A = M.vertex_adjacency(F, len(V))
+    assert A.shape == (len(V), len(V)) and A.nnz == 2 * len(E)
+    assert (A != A.T).nnz == 0
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    assert sorted(set(deg)) == [5, 6] and np.sum(deg == 5) == 12
+
+
+def test_cube_normals_and_areas():
+    V, F = _cube()
+    fn = M.face_normals(V, F)
+    centre = V[F].mean(axis=1) - 0.5
+    expected = np.round(centre * 2 * (np.abs(centre) == np.abs(centre).max(1, keepdims=True)))
+    np.testing.assert_allclose(fn, expected, atol=1e-12)
+    np.testing.assert_allclose(M.face_areas(V, F), 0.5)
+    vn = M.vertex_normals(V, F)
+    np.testing.assert_allclose(np.linalg.norm(vn, axis=1), 1.0)
+    # each corner's normal points along its diagonal, but not exactly (triangulation weights)
+    diag = (V - 0.5) / np.linalg.norm(V - 0.5, axis=1, keepdims=True)
+    assert np.all(np.einsum("ij,ij->i", vn, diag) > 0.9)
+    assert M.mesh_volume(V, F) == pytest.approx(1.0)
+    assert M.is_manifold(F) and M.is_watertight(F)
+
+
+def test_icosphere_normals_radial():
+    V, F = M.icosphere(3)
+    vn = M.vertex_normals(V, F)
+    assert np.min(np.einsum("ij,ij->i", vn, V)) > 0.9999
+    assert M.mesh_volume(V, F) == pytest.approx(4 / 3 * np.pi, rel=0.01)
+    lo, hi = M.bounding_box(V)
+    np.testing.assert_allclose(lo, -1, atol=1e-9)
+    np.testing.assert_allclose(hi, 1, atol=1e-9)
+
+
+def test_watertight_manifold_checks():
+    V, F = M.icosphere(2)
+    assert M.is_watertight(F) and M.is_manifold(F)
+    G = F[1:]
+    assert not M.is_watertight(G) and not M.is_manifold(G)
+    assert M.is_manifold(G, allow_boundary=True)
+    # flipped face: orientation inconsistent
+    H = F.copy()
+    H[0] = H[0, ::-1]
+    assert M.is_watertight(H) and not M.is_manifold(H)
+    # two spheres glued at one vertex: edges fine, but that vertex's link is two fans
+    V2 = V + [2.0, 0, 0]
+    F2 = F + len(V)
+    F2[F2 == len(V)] = 0          # vertex 0 of the second sphere is vertex 0 of the first
+    both = np.vstack([F, F2])
+    assert M.is_watertight(both)
+    assert not M.is_manifold(both)
+    # a fin: three faces on one edge
+    fin = np.vstack([F, [[F[0, 0], F[0, 1], len(V)]]])
+    assert not M.is_watertight(fin) and not M.is_manifold(fin)
+
+
+def test_springs():
+    V, F = M.icosphere(1)
+    S = M.structural_springs(F)
+    np.testing.assert_array_equal(S, M.edges(F))
+    fl = M.flex_springs(F)
+    assert len(fl) == len(S)                  # closed mesh: one per edge
+    # a flex spring joins two vertices two edges apart that are not neighbours
+    A = M.vertex_adjacency(F, len(V)).tocsr()
+    assert not np.any(np.asarray(A[fl[:, 0], fl[:, 1]]).ravel())
+    assert np.all((A @ A)[fl[:, 0], fl[:, 1]] > 0)
+    # two triangles sharing an edge: one flex spring, between the far corners
+    T = np.array([[0, 1, 2], [1, 0, 3]], dtype=np.int32)
+    np.testing.assert_array_equal(M.flex_springs(T), [[2, 3]])
+    L = M.spring_lengths(V, fl)
+    assert L.shape == (len(fl),) and np.all(L > M.edge_lengths(V, F).max())
+
+
+def test_geodesic_on_sphere():
+    V, F = M.icosphere(4)
+    src = [0, 100]
+    true = np.arccos(np.clip(V[src] @ V.T, -1, 1))         # great-circle distance, unit sphere
+    far = true > 0.3
+    D = {}
+    # measured on this mesh: unfolded median 1.5%, max 4.6%; edges median 7%, max 22%
+    for method, med, worst in (("unfolded", 0.025, 0.06), ("edges", 0.10, 0.25)):
+        D[method] = M.geodesic_distances(V, F, src, method=method)
+        assert D[method].shape == (2, len(V))
+        rel = D[method][far] / true[far] - 1
+        # upper bound of the inscribed polyhedron's geodesic (a hair shorter than the sphere's)
+        assert rel.min() > -0.01, method
+        assert np.median(rel) < med and rel.max() < worst, (method, np.median(rel), rel.max())
+    assert np.all(D["unfolded"] <= D["edges"] + 1e-12)
+    Dl = M.geodesic_distances(V, F, src, max_distance=0.5)
+    assert np.all(np.isinf(Dl[true > 0.6]))
+    S = M.geodesic_distances(V, F, src, max_distance=0.5, sparse=True)
+    dense = np.where(np.isfinite(Dl), Dl, 0)
+    np.testing.assert_allclose(S.toarray(), dense)
+
+
+def test_self_intersections_known_cases():
+    V, F = M.icosphere(3)
+    assert M.self_intersections(V, F) == 0
+    # two interpenetrating spheres in one mesh
+    V2 = np.vstack([V, V + [1.0, 0.0, 0.0]])
+    F2 = np.vstack([F, F + len(V)])
+    n = M.self_intersections(V2, F2)
+    assert n > 0
+    P = M.intersecting_pairs(V2, F2)
+    assert np.all((P[:, 0] < len(F)) & (P[:, 1] >= len(F)))   # only across the two spheres
+    # the intersection circle (x = 0.5, radius sqrt(3)/2) is crossed by every pair found
+    cen = V2[F2[P]].mean(axis=2)
+    assert np.all(np.abs(cen[..., 0] - 0.5) < 0.2)
+    # two separated spheres: none
+    V3 = np.vstack([V, V + [2.5, 0.0, 0.0]])
+    assert M.self_intersections(V3, F2) == 0
+
+
+def test_self_intersections_hand_made():
+    # two triangles crossing like links of a chain -> exactly one pair
+    V = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0],
+                  [0.5, 0.5, -1], [0.5, 0.5, 1], [3, 3, 0.2]], dtype=np.float64)
+    F = np.array([[0, 1, 2], [3, 4, 5]], dtype=np.int32)
+    assert M.self_intersections(V, F) == 1
+    # moved away: none
+    assert M.self_intersections(V + np.array([[0, 0, 0]] * 3 + [[5, 0, 0]] * 3), F) == 0
+    # pairs that share a vertex are excluded even when they cross
+    G = np.array([[0, 1, 2], [0, 4, 3]], dtype=np.int32)
+    assert M.self_intersections(V, G) == 0
+    # a third triangle crossing both -> 2 more pairs (3 in all)
+    W = np.vstack([V, [[1.0, -1, 0.5], [1.0, 3, 0.5], [1.0, 1, -3]]])
+    H = np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8]], dtype=np.int32)
+    assert M.self_intersections(W, H) == 3
+
+
+def test_remove_unreferenced_and_errors():
+    V, F = M.icosphere(1)
+    V2 = np.vstack([V, [[9, 9, 9]]])
+    F2 = F[::-1] + 0
+    W, G, kept = M.remove_unreferenced(np.vstack([[[5, 5, 5]], V2]), F2 + 1)
+    np.testing.assert_allclose(W, V)
+    np.testing.assert_array_equal(G, F2)
+    assert np.array_equal(kept, np.arange(1, len(V) + 1))
+    with pytest.raises(M.MeshError, match="shape"):
+        M.face_normals(V, F[:, :2])
+    with pytest.raises(M.MeshError, match="indices"):
+        M.face_normals(V[:10], F)
