@@ -1,0 +1,177 @@
+import numpy as np
+import pytest
+
+from conftest import shared_data
+from elastic_mesh_capture.core import silhouettes as S
+from elastic_mesh_capture.core.capture import Camera
+
+
+def test_mask_from_image_any_depth():
+    m = np.zeros((10, 12), bool)
+    m[2:6, 3:9] = True
+    for img in (m.astype(np.uint8) * 255, m.astype(np.uint16) * 65535, m.astype(np.float32),
+                m, np.dstack([m * 200] * 3).astype(np.uint8)):
+        np.testing.assert_array_equal(S.mask_from_image(img), m)
+    bgra = np.zeros((10, 12, 4), np.uint8)
+    bgra[..., :3] = 255                       # white everywhere: only alpha tells
+    bgra[..., 3] = m * 255
+    np.testing.assert_array_equal(S.mask_from_image(bgra), m)
+    # threshold is a fraction of the range: 16-bit value 30000 is below half, 40000 above
+    v = np.array([[30000, 40000]], np.uint16)
+    np.testing.assert_array_equal(S.mask_from_image(v), [[False, True]])
+    np.testing.assert_array_equal(S.mask_from_image(v, threshold=0.4), [[True, True]])
+    with pytest.raises(S.SilhouetteError, match="channel 5"):
+        S.mask_from_image(bgra, channel=5, camera="c3")
+
+
+def test_chroma_key_synthetic():
+    img = np.zeros((20, 20, 3), np.uint8)
+    img[:] = (30, 160, 40)                    # BGR green screen
+    img[10:, :] = (10, 50, 12)                # a dark fold of the screen is still screen
+    img[5:9, 5:9] = (40, 40, 200)             # red subject
+    img[12:15, 12:15] = (90, 90, 90)          # grey subject
+    fg = S.chroma_key(img)
+    expect = np.zeros((20, 20), bool)
+    expect[5:9, 5:9] = True
+    expect[12:15, 12:15] = True
+    np.testing.assert_array_equal(fg, expect)
+    np.testing.assert_array_equal(S.chroma_key(img[..., ::-1], order="rgb"), expect)
+    blue = img[..., [1, 0, 2]]                # swap B and G: a blue screen
+    np.testing.assert_array_equal(S.chroma_key(blue, key="blue"), expect)
+
+
+def _dome_mask_path(root, k):
+    for p in (root / "masks" / f"lkB_{k:04d}_segmented.png", root / "masks" / f"lkB_{k:05d}_segmented.png"):
+        if p.exists():
+            return p
+    raise FileNotFoundError(k)
+
+
+def test_chroma_key_on_dome_lkB():
+    import cv2
+
+    root = shared_data("dome-lkB")
+    ious = []
+    for cam in (0, 5, 9, 10, 17):             # incl. both sides of the zero-padding change
+        img = cv2.imread(str(root / "images" / f"lkB_{cam + 1:05d}.png"))
+        given = S.mask_from_image(cv2.imread(str(_dome_mask_path(root, cam)), cv2.IMREAD_UNCHANGED))
+        fg = S.clean_mask(S.chroma_key(img), min_blob_area=2000, max_hole_area=100)
+        S.check_mask(fg, Camera(str(cam), 1024, 768, np.diag([1000.0, 1000, 1])), frame=0)
+        ious.append((fg & given).sum() / (fg | given).sum())
+    assert min(ious) >= 0.9, ious
+
+
+def _textured_background(shape=(40, 50), seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(0.25, 0.85, size=shape + (3,))
+
+
+def test_horprasert_shadow_highlight_foreground():
+    rng = np.random.default_rng(1)
+    bg = _textured_background()
+    noise = 0.01
+    plates = [np.clip(bg + rng.normal(0, noise, bg.shape), 0, 1) for _ in range(12)]
+    model = S.BackgroundModel.fit([(p * 255).round().astype(np.uint8) for p in plates])
+    img = np.clip(bg + rng.normal(0, noise, bg.shape), 0, 1)
+    img[5:15, 5:20] *= 0.6                     # cast shadow: background darkened by 40%
+    img[25:35, 30:45] = bg[25:35, 30:45] * 1.3  # highlight: brighter, same chromaticity
+    img[20:30, 5:15] = [0.9, 0.1, 0.2]         # an object of another colour
+    img[2:6, 40:48] = [0.03, 0.03, 0.03]       # a black object (too dark to be a shadow)
+    cls = model.classify((np.clip(img, 0, 1) * 255).round().astype(np.uint8))
+    assert np.mean(cls[5:15, 5:20] == S.SHADOW) > 0.97
+    assert np.mean(cls[25:35, 30:45] == S.HIGHLIGHT) > 0.97
+    assert np.all(cls[20:30, 5:15] == S.FOREGROUND)
+    assert np.all(cls[2:6, 40:48] == S.FOREGROUND)
+    rest = np.ones(bg.shape[:2], bool)
+    for sl in (np.s_[5:15, 5:20], np.s_[25:35, 30:45], np.s_[20:30, 5:15], np.s_[2:6, 40:48]):
+        rest[sl] = False
+    assert np.mean(cls[rest] == S.BACKGROUND) > 0.99
+    fg = S.subtract_background((np.clip(img, 0, 1) * 255).round().astype(np.uint8), model)
+    assert fg[20:30, 5:15].all() and not fg[5:15, 5:20].any()
+    # one plate also works (floors stand in for the spread)
+    one = S.BackgroundModel.fit(plates[0])
+    c1 = one.classify(img)
+    assert np.mean(c1[5:15, 5:20] == S.SHADOW) > 0.95 and np.all(c1[20:30, 5:15] == S.FOREGROUND)
+    with pytest.raises(S.SilhouetteError, match="camera 'c7'.*frame 3.*does not match"):
+        model.classify(img[:30], camera="c7", frame=3)
+
+
+def test_median_plate():
+    rng = np.random.default_rng(2)
+    bg = (_textured_background((30, 30)) * 255).astype(np.uint8)
+    frames = []
+    for t in range(9):
+        f = bg.copy()
+        f[5:12, 3 * t:3 * t + 6] = (255, 0, 255)   # a subject walking across
+        frames.append(f)
+    plate = S.median_plate(frames)
+    assert plate.dtype == np.uint8
+    np.testing.assert_array_equal(plate, bg)
+    with pytest.raises(S.SilhouetteError, match="no frames"):
+        S.median_plate([])
+
+
+def test_clean_mask_speck_and_hole():
+    m = np.zeros((30, 30), bool)
+    m[5:25, 5:25] = True
+    m[10, 10:13] = False              # a 3-pixel hole
+    m[1, 27:30] = False
+    m[2, 1:4] = True                  # a 3-pixel speck
+    c = S.clean_mask(m, min_blob_area=4, max_hole_area=3)
+    expect = np.zeros((30, 30), bool)
+    expect[5:25, 5:25] = True
+    np.testing.assert_array_equal(c, expect)
+    # limits are inclusive/exclusive as documented: a 3-pixel speck survives min_blob_area=3,
+    # a 3-pixel hole stays with max_hole_area=2
+    c2 = S.clean_mask(m, min_blob_area=3, max_hole_area=2)
+    assert c2[2, 1:4].all() and not c2[10, 10:13].any()
+    # background touching the border is never a hole
+    b = np.ones((10, 10), bool)
+    b[0, 4:6] = False
+    assert not S.clean_mask(b, max_hole_area=10)[0, 4:6].any()
+    # opening removes a one-pixel bridge between two blobs; keep_largest keeps one
+    two = np.zeros((20, 40), bool)
+    two[5:15, 2:12] = True
+    two[4:16, 20:34] = True
+    two[10, 12:20] = True
+    o = S.clean_mask(two, open_radius=1, keep_largest=True)
+    assert o[10, 25] and not o[10, 15] and not o[10, 5]
+
+
+def test_distance_to_contour_square():
+    m = np.zeros((40, 50), bool)
+    m[10:30, 15:35] = True            # square, contour = its outermost ring of pixels
+    for exact in (False, True):
+        dist, near = S.distance_to_contour(m, exact=exact)
+        assert dist.dtype == np.float32 and near.shape == (40, 50, 2)
+        ys, xs = np.mgrid[0:40, 0:50]
+        # brute force: exact Euclidean distance to the contour pixels
+        cy, cx = np.nonzero(S.contour_pixels(m))
+        assert len(cy) == 4 * 20 - 4
+        d2 = (xs[..., None] - cx) ** 2 + (ys[..., None] - cy) ** 2
+        truth = np.sqrt(d2.min(axis=2))
+        np.testing.assert_allclose(dist, truth, atol=1e-5)
+        # the nearest pixel is a contour pixel at that distance
+        assert S.contour_pixels(m)[near[..., 1], near[..., 0]].all()
+        np.testing.assert_allclose(np.hypot(near[..., 0] - xs, near[..., 1] - ys), dist, atol=1e-5)
+    # known values: the centre is 10 px from the nearest side ring... (square 20 px wide)
+    assert dist[19, 24] == pytest.approx(9.0)  # rows 10..29: ring rows 10 and 29; 19 - 10 = 9
+    assert dist[0, 0] == pytest.approx(np.hypot(15, 10))
+    assert dist[10, 20] == 0 and tuple(near[10, 20]) == (20, 10)
+
+
+def test_check_mask_errors():
+    cam = Camera("cam07", 8, 6, np.diag([10.0, 10.0, 1.0]))
+    good = np.zeros((6, 8), bool)
+    good[2:4, 2:5] = True
+    assert S.check_mask(good, cam, frame=12).dtype == bool
+    with pytest.raises(S.SilhouetteError, match=r"camera 'cam07', frame 12: mask is empty"):
+        S.check_mask(np.zeros((6, 8)), cam, frame=12)
+    with pytest.raises(S.SilhouetteError, match="full"):
+        S.check_mask(np.ones((6, 8)), cam, frame=12)
+    with pytest.raises(S.SilhouetteError, match=r"cam07.*mask is 6x8 but the image is 8x6"):
+        S.check_mask(np.zeros((8, 6)), cam, frame=12)
+    with pytest.raises(S.SilhouetteError, match="frame 4.*4x3"):
+        S.check_mask(good, "cam01", frame=4, shape=(3, 4))
+    with pytest.raises(S.SilhouetteError, match="no contour"):
+        S.distance_to_contour(np.zeros((5, 5), bool), camera="c1", frame=0)
