@@ -2,16 +2,25 @@
 
 ``register()``/``unregister()`` are called by the package root. Each submodule that defines
 Blender classes exposes its own ``register``/``unregister``; list it in ``_MODULES`` (order is
-registration order; unregistration runs in reverse).
+registration order: properties before the operators and panels that use them;
+unregistration runs in reverse).
 """
-from .operators import about
+from . import cli, panels, properties
+from .operators import about, export_cameras, import_capture, look_through
 
-_MODULES = (about,)
+_MODULES = (properties, about, import_capture, export_cameras, look_through, panels, cli)
 
 
 def register():
-    for module in _MODULES:
-        module.register()
+    done = []
+    try:
+        for module in _MODULES:
+            module.register()
+            done.append(module)
+    except Exception:
+        for module in reversed(done):
+            module.unregister()
+        raise
 
 
 def unregister():
