@@ -22,9 +22,17 @@ def _build(argv):
     return build_extension.main(argv)
 
 
+def _import(argv):
+    """Import a capture into a new .blend: import --capture DIR --out scene.blend (see addon/cli.py)"""
+    from tools import blender_cli
+
+    return blender_cli.main(["import", *argv])
+
+
 VERBS = {
     "test": _test,
     "build": _build,
+    "import": _import,
 }
 
 
