@@ -1,0 +1,334 @@
+"""The six forces of the elastic mesh model (paper Sec. 2.2) and the types they share.
+
+Each force lives in its own module as a pure function of the mesh state (arrays in, an
+``(n, 3)`` force array out), so that it can be tested alone:
+
+==============  =========================  ==========================================
+force           module                     paper
+==============  =========================  ==========================================
+F_e photometric :mod:`.photometric`        Eq. (2), (3)
+F_s silhouette  :mod:`.silhouette`         Eq. (4), (5)
+F_i smoothness  :mod:`.smoothness`         Eq. (6)
+F_d drift       :mod:`.drift`              Eq. (7)-(9)
+F_n inertia     :mod:`.inertia`            Eq. (10), (11)
+F_r repulsive   :mod:`.repulsive`          Eq. (12)
+==============  =========================  ==========================================
+
+and :func:`total_force` is Eq. (1): each force is scaled so that its largest magnitude is 1
+(:func:`normalize_max`) and weighted by :class:`ForceWeights`.
+
+Normalisation (a choice the paper leaves open). "Each force scaled so that its largest
+magnitude is 1" is taken literally by :func:`normalize_max`. Applied afresh at every
+iteration it keeps the largest vertex displacement constant for ever, so the mesh can never come
+to rest. :class:`ForceNormalizer` therefore divides each force by the *running maximum* of its
+largest magnitude over the iterations of one deformation: at the first iteration this is exactly
+the paper's normalisation, and as the mesh approaches equilibrium the forces decay and the
+displacement goes to zero, which is what the stopping rule (step 4.4) measures.
+
+Robust maximum (a second choice). The literal largest magnitude is set by one outlier vertex
+(for F_e, a vertex on a texture edge: on the synthetic textured sphere the median |F_e| is 0.17
+of the largest), so the typical vertex barely moves. :class:`ForceNormalizer` therefore uses by
+default the 95th percentile of the *non-zero* magnitudes as "the largest magnitude" and clips the
+few larger vectors to length 1, so that every normalised force still has largest magnitude 1 (as
+the paper asks) while the bulk is not crushed by outliers. ``percentile=100`` is the paper's
+literal rule. Non-zero entries only: the sparse forces (F_s acts on contour generators, F_r on a
+few pairs) keep their scale.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from ..capture import Camera
+
+__all__ = ["View", "Frame", "ForceWeights", "ForceNormalizer", "normalize_max", "total_force",
+           "FORCE_NAMES", "ForceInputError"]
+
+#: The force names used as keys everywhere (dicts of forces, weights, diagnostics).
+FORCE_NAMES = ("photometric", "silhouette", "smoothness", "drift", "inertia", "repulsive")
+
+
+class ForceInputError(ValueError):
+    """Inputs to a force with the wrong shape or content; the message names what is wrong."""
+
+
+def _contour_distance(mask: np.ndarray):
+    """Distance (H, W) float32 in pixels from every pixel to the nearest contour pixel of
+    ``mask``, and that pixel's coordinates (H, W, 2) float32 as ``(x, y)``.
+
+    The contour is the inner boundary of the silhouette: mask pixels with a 4-neighbour
+    outside the mask (the image border does not count as outside). Private fallback used
+    until/unless :func:`core.silhouettes.distance_to_contour` is available.
+    """
+    import cv2
+
+    m = mask.astype(np.uint8)
+    inner = (m > 0) & (cv2.erode(m, np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8),
+                                 borderType=cv2.BORDER_REPLICATE) == 0)
+    H, W = m.shape
+    if not inner.any():
+        return (np.full((H, W), np.inf, np.float32), np.full((H, W, 2), np.nan, np.float32))
+    src = (~inner).astype(np.uint8)
+    dist, labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE,
+                                                   labelType=cv2.DIST_LABEL_PIXEL)
+    # label k (1-based) is the k-th zero pixel of src in row-major order
+    ys, xs = np.nonzero(inner)
+    lut = np.stack([xs, ys], axis=1).astype(np.float32)
+    nearest = lut[labels - 1]
+    # distanceTransform's label nearest is exact but its distance is the mask approximation;
+    # recompute the true Euclidean distance to the labelled pixel
+    gy, gx = np.mgrid[0:H, 0:W].astype(np.float32)
+    dist = np.hypot(nearest[..., 0] - gx, nearest[..., 1] - gy).astype(np.float32)
+    return dist, nearest
+
+
+@dataclass(eq=False)
+class View:
+    """One camera's observation at one frame.
+
+    Parameters
+    ----------
+    camera : Camera
+    image : (H, W, 3) float32
+        RGB in [0, 1], at the camera's resolution, distortion NOT removed (projection with
+        :meth:`Camera.project` includes distortion, so the raw image is sampled directly).
+    mask : (H, W) bool
+        The observed silhouette S_o,c.
+
+    Derived data are computed on first use and cached: :attr:`gray`, :attr:`gradient`
+    (image-gradient magnitude, for Eq. (13)), :attr:`contour_distance` and
+    :attr:`contour_nearest` (for the silhouette force).
+    """
+
+    camera: Camera
+    image: np.ndarray
+    mask: np.ndarray
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self):
+        cam = self.camera
+        img = np.asarray(self.image)
+        if img.ndim == 2:
+            img = np.repeat(img[..., None], 3, axis=2)
+        if img.ndim != 3 or img.shape[2] != 3:
+            raise ForceInputError(f"camera {cam.name!r}: image must be (H, W, 3) RGB, got {img.shape}")
+        if img.shape[:2] != (cam.height, cam.width):
+            raise ForceInputError(f"camera {cam.name!r}: image is {img.shape[1]}x{img.shape[0]} "
+                                  f"but the camera is {cam.width}x{cam.height}")
+        mask = np.asarray(self.mask).astype(bool)
+        if mask.shape != (cam.height, cam.width):
+            raise ForceInputError(f"camera {cam.name!r}: mask is {mask.shape[1]}x{mask.shape[0]} "
+                                  f"but the camera is {cam.width}x{cam.height}")
+        self.image = np.ascontiguousarray(img, dtype=np.float32)
+        self.mask = mask
+
+    def _cached(self, key, fn):
+        if key not in self._cache:
+            self._cache[key] = fn()
+        return self._cache[key]
+
+    @property
+    def gray(self) -> np.ndarray:
+        """(H, W) float32 luminance (Rec. 601 weights)."""
+        return self._cached("gray", lambda: np.ascontiguousarray(
+            self.image @ np.array([0.299, 0.587, 0.114], np.float32)))
+
+    @property
+    def gradient(self) -> np.ndarray:
+        """(H, W) float32 magnitude of the luminance gradient (Sobel / 8: intensity per pixel)."""
+        import cv2
+
+        def f():
+            g = self.gray
+            gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+            gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+            return np.hypot(gx, gy)
+        return self._cached("gradient", f)
+
+    def _contour(self):
+        def f():
+            try:
+                from ..silhouettes import distance_to_contour  # noqa: F401
+            except ImportError:
+                distance_to_contour = None
+            if distance_to_contour is not None:
+                try:
+                    return _adapt_contour(distance_to_contour(self.mask), self.mask.shape)
+                except Exception:
+                    pass
+            return _contour_distance(self.mask)
+        return self._cached("contour", f)
+
+    @property
+    def contour_distance(self) -> np.ndarray:
+        """(H, W) float32: pixels from each pixel centre to the observed contour of S_o,c."""
+        return self._contour()[0]
+
+    @property
+    def contour_nearest(self) -> np.ndarray:
+        """(H, W, 2) float32: ``(x, y)`` of the nearest observed-contour pixel."""
+        return self._contour()[1]
+
+
+def _adapt_contour(result, shape):
+    """Accept :func:`core.silhouettes.distance_to_contour`'s ``(dist, nearest)`` if its nearest
+    map is ``(H, W, 2)`` in ``(x, y)`` order; anything else raises (then the fallback is used)."""
+    dist, nearest = result
+    dist = np.asarray(dist, np.float32)
+    nearest = np.asarray(nearest, np.float32)
+    if dist.shape != shape or nearest.shape != shape + (2,):
+        raise ValueError("unexpected distance_to_contour layout")
+    return dist, nearest
+
+
+@dataclass
+class Frame:
+    """The observations of one frame: its number and the views of the cameras available then.
+
+    A camera missing a frame (or with an empty mask) is simply absent from ``views``.
+    """
+
+    number: int
+    views: list
+
+    @property
+    def cameras(self) -> list:
+        return [v.camera for v in self.views]
+
+    def __len__(self) -> int:
+        return len(self.views)
+
+
+@dataclass
+class ForceWeights:
+    """The coefficients of Eq. (1); the paper's values by default (Sec. 3). Any may be 0
+    (ablation): a force with weight 0 is not even evaluated by the integrator."""
+
+    alpha: float = 0.2     # photometric F_e
+    beta: float = 0.15     # silhouette F_s
+    gamma: float = 0.15    # smoothness F_i
+    delta: float = 0.2     # drift F_d
+    epsilon: float = 0.1   # inertia F_n
+    zeta: float = 0.2      # repulsive F_r
+
+    def as_dict(self) -> dict:
+        """``{force name: weight}`` in :data:`FORCE_NAMES` order."""
+        return dict(zip(FORCE_NAMES, (getattr(self, f.name) for f in fields(self))))
+
+    @classmethod
+    def intra_frame(cls, alpha=0.2, beta=0.15, gamma=0.15) -> "ForceWeights":
+        """Only F_e, F_s and F_i (the frame-and-skin model of [1], used for frame 0)."""
+        return cls(alpha, beta, gamma, 0.0, 0.0, 0.0)
+
+
+def normalize_max(f, scale: float | None = None) -> np.ndarray:
+    """Scale a force field so its largest vertex magnitude is 1.
+
+    Parameters
+    ----------
+    f : (n, 3) array_like
+    scale : float, optional
+        Divide by this instead of ``f``'s own largest magnitude (see :class:`ForceNormalizer`).
+
+    Returns
+    -------
+    (n, 3) float64
+        ``f / max_v |f_v|``; a force that is zero everywhere (or a zero scale) stays zero.
+    """
+    f = np.asarray(f, dtype=np.float64)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ForceInputError(f"a force must be an (n, 3) array, got shape {f.shape}")
+    if scale is None:
+        scale = float(np.sqrt((f * f).sum(1).max())) if len(f) else 0.0
+    if not (scale > 0) or not np.isfinite(scale):
+        return np.zeros_like(f)
+    return f / scale
+
+
+class ForceNormalizer:
+    """Per-force normalisation by the running maximum of a robust largest magnitude (see the
+    module docstring). Call it with ``(name, force)`` at every iteration; call :meth:`reset`
+    when a new deformation (a new frame) starts.
+
+    Parameters
+    ----------
+    percentile : float
+        Which percentile of the non-zero magnitudes counts as "the largest" (100: the maximum,
+        the paper's literal rule). Vectors longer than the scale are clipped to length 1.
+    running : bool
+        Keep the running maximum of the scale over calls (default); False renormalises afresh
+        at every call.
+    """
+
+    def __init__(self, percentile: float = 95.0, running: bool = True):
+        if not 0 < percentile <= 100:
+            raise ValueError(f"percentile must be in (0, 100], got {percentile}")
+        self.percentile = float(percentile)
+        self.running = bool(running)
+        self.scales: dict[str, float] = {}
+
+    def reset(self):
+        self.scales.clear()
+
+    def scale_of(self, f) -> float:
+        """The robust largest magnitude of ``f`` (0 for a zero force)."""
+        mag = np.sqrt((np.asarray(f, np.float64) ** 2).sum(1))
+        mag = mag[mag > 0]
+        if mag.size == 0:
+            return 0.0
+        return float(mag.max() if self.percentile >= 100 else np.percentile(mag, self.percentile))
+
+    def __call__(self, name: str, f) -> np.ndarray:
+        f = np.asarray(f, dtype=np.float64)
+        m = self.scale_of(f)
+        if np.isfinite(m):
+            self.scales[name] = max(self.scales.get(name, 0.0), m) if self.running else m
+        g = normalize_max(f, self.scales.get(name, 0.0))
+        mag = np.sqrt((g * g).sum(1))
+        over = mag > 1.0
+        if over.any():
+            g[over] /= mag[over, None]
+        return g
+
+
+def total_force(forces: Mapping[str, np.ndarray], weights: ForceWeights | Mapping[str, float] | None = None,
+                normalizer: ForceNormalizer | None = None) -> np.ndarray:
+    """Eq. (1): ``F = alpha F_e + beta F_s + gamma F_i + delta F_d + epsilon F_n + zeta F_r``.
+
+    Parameters
+    ----------
+    forces : mapping name -> (n, 3) array
+        Raw (unnormalised) forces keyed by :data:`FORCE_NAMES`; missing ones count as zero.
+    weights : ForceWeights or mapping, optional
+        Default: the paper's values.
+    normalizer : ForceNormalizer, optional
+        When given, each force is divided by its running maximum magnitude; otherwise by its
+        own largest magnitude (:func:`normalize_max`, the paper's literal rule).
+
+    Returns
+    -------
+    (n, 3) float64
+    """
+    w = (weights or ForceWeights())
+    w = w.as_dict() if isinstance(w, ForceWeights) else dict(w)
+    unknown = set(forces) - set(FORCE_NAMES)
+    if unknown:
+        raise ForceInputError(f"unknown force name(s) {sorted(unknown)}; expected {FORCE_NAMES}")
+    total = None
+    for name, f in forces.items():
+        if f is None:
+            continue
+        f = np.asarray(f, np.float64)
+        if total is None:
+            total = np.zeros_like(f)
+        elif f.shape != total.shape:
+            raise ForceInputError(f"force {name!r} has shape {f.shape}, others {total.shape}")
+        k = float(w.get(name, 0.0))
+        if k == 0.0:
+            continue
+        total += k * (normalizer(name, f) if normalizer is not None else normalize_max(f))
+    if total is None:
+        raise ForceInputError("total_force needs at least one force")
+    return total

@@ -1,0 +1,164 @@
+"""F_d, the drift force along motion-flow lines (Eq. (7)-(9)), and the line potential shared
+with the inertia force.
+
+The motion flow (:mod:`core.motion_flow`) gives one line per vertex of the mesh at ``t``,
+``l_i`` from ``s_i`` (the vertex at ``t``) to ``e_i`` (where the registration moves it at
+``t+1``). Lines are segments ``p(t) = s + t (e - s)``, ``t in [0, 1]``. For a vertex at ``q``:
+
+* ``l_v`` is the line nearest to ``q`` (point-to-segment distance), found with a cKDTree over
+  points sampled along every line every ``spacing`` (default: half the median distance between
+  neighbouring line starts, i.e. about half an edge), then the exact segment distance to the
+  lines of the ``k`` nearest samples. The true nearest line is missed only when ``k`` samples of
+  other lines are nearer than ``spacing / 2`` plus the true distance.
+* ``p`` is the point of ``l_v`` nearest to ``q``, ``t* = clip((q - s).u / |u|^2, 0, 1)``,
+  ``u = e - s``.
+
+Potentials (``form``) and their analytic gradients (``P = u u^T / |u|^2``; for ``0 < t* < 1``
+``p = s + P (q - s)``, so ``dp/dq = P``; ``q - p`` is orthogonal to ``u``):
+
+``"paper"``, Eq. (8) literally: ``E = |s - p|^2 - |q - p|^2``.
+    ``grad |s - p|^2 = 2 P (p - s) = 2 (p - s)`` and ``grad |q - p|^2 = 2 (I - P)(q - p) =
+    2 (q - p)``, so ``grad E = 2 (p - s) + 2 (p - q)`` inside the segment. Beyond the end
+    (``t* = 1``, ``p = e`` constant) ``grad E = 2 (p - q)``; before the start likewise with
+    ``p = s``. The along-line part ``2 (p - s)`` vanishes at the start: a vertex sitting
+    exactly on ``s`` -- which is where every vertex is when a frame's deformation begins --
+    is a stationary point and gets no force at all.
+
+``"end"`` (the default, the project's choice): ``E = -|e - p|^2 - |q - p|^2``.
+    Also largest (zero) at the end of the flow and increasing along it, as the paper asks of
+    E_d, but without the stationary start: inside the segment ``grad E = 2 (e - p) + 2 (p - q)
+    = 2 (e - q)``; beyond the end likewise ``2 (e - q)``; before the start ``2 (s - q)`` (the
+    vertex is first brought back onto the line). So a vertex is pulled to the flow's end,
+    everywhere along the flow, with a strength proportional to its distance from it.
+
+Both forces are ``F = grad E`` (Eq. (9): E is maximised), in world units (length); the total
+force normalises them anyway.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import ForceInputError
+
+__all__ = ["nearest_points_on_segments", "line_potential", "nearest_lines", "drift_force",
+           "drift_energy"]
+
+_FORMS = ("end", "paper")
+
+
+def nearest_points_on_segments(q, s, e):
+    """Closest points ``p`` (n, 3) on segments ``s -> e`` (row-wise) to points ``q`` and the
+    clipped parameters ``t`` (n,) in [0, 1] (0 for degenerate segments)."""
+    u = e - s
+    uu = np.einsum("ij,ij->i", u, u)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(uu > 0, np.einsum("ij,ij->i", q - s, u) / uu, 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    return s + t[:, None] * u, t
+
+
+def line_potential(q, s, e, form: str = "end"):
+    """The line potential ``E`` (n,) and its gradient (n, 3) for points ``q`` on their own
+    segments ``s -> e`` (all (n, 3), row-wise). See the module docstring for the forms."""
+    if form not in _FORMS:
+        raise ForceInputError(f"line potential form must be one of {_FORMS}, got {form!r}")
+    q, s, e = (np.asarray(a, np.float64) for a in (q, s, e))
+    p, t = nearest_points_on_segments(q, s, e)
+    qp = q - p
+    if form == "paper":
+        E = np.sum((s - p) ** 2, 1) - np.sum(qp ** 2, 1)
+        inside = (t > 0) & (t < 1)
+        grad = -2.0 * qp + 2.0 * (p - s) * inside[:, None]
+    else:
+        E = -np.sum((e - p) ** 2, 1) - np.sum(qp ** 2, 1)
+        before = t <= 0
+        grad = np.where(before[:, None], 2.0 * (s - q), 2.0 * (e - q))
+        # a degenerate line (s == e) is a point attractor either way
+    return E, grad
+
+
+def _default_spacing(s):
+    if len(s) < 2:
+        return 1.0
+    d, _ = cKDTree(s).query(s, k=2)
+    m = float(np.median(d[:, 1]))
+    return 0.5 * m if m > 0 else 1.0
+
+
+def nearest_lines(q, starts, ends, spacing: float | None = None, k: int = 8) -> np.ndarray:
+    """Index (n,) of the line of ``starts -> ends`` nearest to each point of ``q``.
+
+    Parameters
+    ----------
+    q : (n, 3)
+    starts, ends : (N, 3)
+        The lines L (Eq. (7)).
+    spacing : float, optional
+        Sampling step along the lines (world units); see the module docstring.
+    k : int
+        Candidate samples examined per point.
+    """
+    q = np.asarray(q, np.float64)
+    s = np.asarray(starts, np.float64)
+    e = np.asarray(ends, np.float64)
+    if s.shape != e.shape or s.ndim != 2 or s.shape[1] != 3 or len(s) == 0:
+        raise ForceInputError(f"flow lines need matching non-empty (N, 3) starts and ends, "
+                              f"got {s.shape} and {e.shape}")
+    h = _default_spacing(s) if spacing is None else float(spacing)
+    L = np.linalg.norm(e - s, axis=1)
+    m = np.ceil(L / h).astype(np.int64) + 1                 # samples per line, ends included
+    line = np.repeat(np.arange(len(s)), m)
+    first = np.concatenate([[0], np.cumsum(m)[:-1]])
+    j = np.arange(len(line)) - np.repeat(first, m)
+    t = np.where(m[line] > 1, j / np.maximum(m[line] - 1, 1), 0.0)
+    samples = s[line] + t[:, None] * (e - s)[line]
+    kk = int(min(k, len(samples)))
+    _, idx = cKDTree(samples).query(q, k=kk)
+    idx = idx.reshape(len(q), kk)
+    cand = line[idx]                                         # (n, kk) candidate lines
+    qq = np.repeat(q, kk, axis=0)
+    c = cand.ravel()
+    p, _ = nearest_points_on_segments(qq, s[c], e[c])
+    d2 = np.sum((qq - p) ** 2, 1).reshape(len(q), kk)
+    return cand[np.arange(len(q)), np.argmin(d2, axis=1)]
+
+
+def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None,
+                lines: np.ndarray | None = None):
+    """Eq. (9): ``F_d(v) = grad E_d(q_v)`` on the nearest flow line.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Current positions ``q_v``.
+    starts, ends : (N, 3) float64
+        Flow lines ``s_i -> e_i`` (from :mod:`core.motion_flow`).
+    form : {"end", "paper"}
+        Potential; see the module docstring.
+    spacing : float, optional
+        Line sampling step for the nearest-line search.
+    lines : (n,) int, optional
+        Use these line indices instead of searching (e.g. ``arange(n)``: each vertex's own).
+
+    Returns
+    -------
+    F : (n, 3) float64
+    lines : (n,) int
+        The line ``l_v`` used for each vertex.
+    """
+    V = np.asarray(V, np.float64)
+    s = np.asarray(starts, np.float64)
+    e = np.asarray(ends, np.float64)
+    if lines is None:
+        lines = nearest_lines(V, s, e, spacing)
+    lines = np.asarray(lines, np.int64)
+    _, g = line_potential(V, s[lines], e[lines], form)
+    return g, lines
+
+
+def drift_energy(V, starts, ends, lines, form: str = "end") -> np.ndarray:
+    """E_d (n,) (Eq. (8) for ``form="paper"``) on the given lines."""
+    s = np.asarray(starts, np.float64)[lines]
+    e = np.asarray(ends, np.float64)[lines]
+    return line_potential(np.asarray(V, np.float64), s, e, form)[0]

@@ -1,0 +1,112 @@
+"""F_s, the silhouette force (Eq. (4), (5)), after [1].
+
+For each camera ``c`` in ``C_v``: if ``v`` is a contour generator of the projected mesh
+silhouette S_m,c (decided by :func:`core.visibility.contour_generators` and passed in) but its
+projection ``v'`` is not on the contour of the observed silhouette S_o,c, take the shortest 2D
+vector ``w`` from ``v'`` to the observed contour and back-project it to a 3D vector ``d``; then
+``f_s(v, c) = (n_v . d) n_v`` and ``F_s(v) = sum_c f_s(v, c)``.
+
+Choices:
+
+* **On the observed contour** means within ``tolerance`` pixels (default 0.75) of it. The
+  contour is the inner boundary of the mask (mask pixels with a 4-neighbour outside);
+  distances and nearest contour pixels come from :attr:`core.forces.View.contour_nearest`,
+  looked up at the pixel nearest ``v'``. The 2D vector is from ``v'`` itself (sub-pixel) to that
+  contour pixel's centre; since the contour pixels are the *inner* boundary, the target is
+  moved half a pixel further outwards along ``w`` when ``v'`` is inside S_o,c and half a pixel
+  less far when outside, so the pull is to the boundary of the mask (pixel edge), not to the
+  centres of its outermost pixels.
+* **Back-projection**: ``d`` is the displacement at the vertex's depth ``z`` that moves ``v'``
+  by ``w``: ``d = X(v' + w, z) - q_v`` where ``X(u, z)`` is the world point of pixel ``u`` at
+  camera depth ``z`` (distortion removed with :func:`core.capture.undistort_points`). It lies
+  parallel to the image plane, in world units.
+* Only contour generators that the camera also sees (``visible``) get a force from it.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ..capture import undistort_points
+from . import ForceInputError, View
+
+__all__ = ["silhouette_force", "silhouette_offsets"]
+
+
+def silhouette_offsets(V, view: View, idx, tolerance: float = 0.75):
+    """2D offsets to the observed contour and their 3D back-projections for vertices ``idx``.
+
+    Returns
+    -------
+    w : (k, 2) float64
+        Pixels from ``v'`` to the observed contour (zero where already on it or outside the
+        image).
+    d : (k, 3) float64
+        World-space displacement at the vertex's depth.
+    """
+    cam = view.camera
+    X = np.asarray(V, np.float64)[idx]
+    uv = cam.project(X)
+    z = cam.depth(X)
+    H, W = view.mask.shape
+    ok = np.all(np.isfinite(uv), axis=1) & (z > 0)
+    px = np.clip(np.rint(np.nan_to_num(uv[:, 0])), 0, W - 1).astype(np.int64)
+    py = np.clip(np.rint(np.nan_to_num(uv[:, 1])), 0, H - 1).astype(np.int64)
+    ok &= (uv[:, 0] >= -0.5) & (uv[:, 0] <= W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= H - 0.5)
+    near = view.contour_nearest[py, px].astype(np.float64)
+    dist = view.contour_distance[py, px]
+    inside = view.mask[py, px]
+    w = near - uv
+    L = np.linalg.norm(w, axis=1)
+    ok &= np.isfinite(L) & (dist > tolerance)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unit = np.where(L[:, None] > 0, w / L[:, None], 0.0)
+    w = w + np.where(inside, 0.5, -0.5)[:, None] * unit
+    w[~ok] = 0.0
+    # back-project v' + w at depth z
+    target = np.where(ok[:, None], uv + w, 0.0)
+    xn = undistort_points(target, cam)
+    Xc = np.column_stack([xn * z[:, None], z])
+    Xw = (Xc - cam.t) @ cam.R                                # R^T (Xc - t)
+    d = np.where(ok[:, None], Xw - X, 0.0)
+    return w, d
+
+
+def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
+                     tolerance: float = 0.75) -> np.ndarray:
+    """Eq. (5): ``F_s(v) = sum_{c in C_v} (n_v . d_{v,v'}) n_v`` on contour generators.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    normals : (n, 3) float64
+        Unit vertex normals (outward).
+    views : sequence of View
+        The observations at ``t+1`` (masks S_o,c).
+    contour : (n, n_views) bool
+        Contour generators per camera (:func:`core.visibility.contour_generators`).
+    visible : (n, n_views) bool, optional
+        C_v; when given, a camera contributes only to vertices it sees.
+    tolerance : float
+        Pixels within which ``v'`` counts as on the observed contour.
+
+    Returns
+    -------
+    (n, 3) float64
+    """
+    V = np.asarray(V, np.float64)
+    N = np.asarray(normals, np.float64)
+    contour = np.asarray(contour, bool)
+    if contour.shape != (len(V), len(views)):
+        raise ForceInputError(f"contour generator mask has shape {contour.shape}, expected "
+                              f"({len(V)}, {len(views)}) (vertices x views)")
+    act = contour if visible is None else contour & np.asarray(visible, bool)
+    F = np.zeros_like(V)
+    for c, view in enumerate(views):
+        idx = np.flatnonzero(act[:, c])
+        if len(idx) == 0:
+            continue
+        _, d = silhouette_offsets(V, view, idx, tolerance)
+        F[idx] += np.einsum("ij,ij->i", N[idx], d)[:, None] * N[idx]
+    return F

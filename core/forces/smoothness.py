@@ -1,0 +1,150 @@
+"""F_i, the smoothness force: the spring-mass model of the frame-and-skin mesh (Eq. (6)).
+
+    F_i(v) = sum_j k_j (||q_vj - q_v|| - l_{v,vj}) u_{v,vj}  -  d_v qdot_v
+
+with ``u_{v,vj}`` the unit vector from ``q_v`` to ``q_vj`` (the paper leaves the direction
+implicit; along it a stretched spring pulls ``v`` towards ``v_j`` and a compressed one pushes it
+away). The springs are the mesh edges (structural springs) and, across every interior edge, the
+pair of opposite vertices (flex springs, which resist folding and so keep the curvature):
+:func:`springs_for_mesh` builds both with :mod:`core.mesh`. Spring constants are per spring so
+that the classifier (Sec. 2.3.1) can stiffen the springs inside rigid clusters.
+
+Damping: the ``-d_v qdot_v`` term is computed here when a velocity is given. The integrator in
+:mod:`core.deform` applies its damping to the velocity itself instead (a normalised force would
+rescale the damping along with the springs), and calls this with ``velocity=None``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import ForceInputError
+
+__all__ = ["Springs", "springs_for_mesh", "smoothness_force", "spring_energy", "scale_free_rest"]
+
+
+@dataclass
+class Springs:
+    """The springs of a mesh.
+
+    Attributes
+    ----------
+    pairs : (k, 2) int64
+        Vertex pairs (structural springs first, then flex springs).
+    rest : (k,) float64
+        Natural lengths ``l``, world units.
+    k : (k,) float64
+        Spring constants (dimensionless; the force is normalised afterwards anyway).
+    is_flex : (k,) bool
+    """
+
+    pairs: np.ndarray
+    rest: np.ndarray
+    k: np.ndarray
+    is_flex: np.ndarray
+
+    def stiffened(self, vertices_mask, factor: float) -> "Springs":
+        """A copy whose springs with both ends in ``vertices_mask`` (n,) have ``k * factor``
+        (Sec. 2.3.1 step 3.2: stiffer springs inside a rigid cluster)."""
+        m = np.asarray(vertices_mask, bool)
+        both = m[self.pairs[:, 0]] & m[self.pairs[:, 1]]
+        k = self.k.copy()
+        k[both] *= float(factor)
+        return Springs(self.pairs, self.rest, k, self.is_flex)
+
+
+def springs_for_mesh(V, F, k_structural: float = 1.0, k_flex: float = 0.5, rest_V=None) -> Springs:
+    """Structural and flex springs of a triangle mesh, with natural lengths from its rest state.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        The rest state (the initial state of the deformation) unless ``rest_V`` is given.
+    F : (m, 3) int32
+    k_structural, k_flex : float
+        Spring constants. Flex springs are softer (default half): they span two edges and only
+        need to resist folding.
+    rest_V : (n, 3) float64, optional
+        Positions whose distances give the natural lengths.
+
+    Returns
+    -------
+    Springs
+    """
+    from ..mesh import flex_springs, structural_springs
+
+    V = np.asarray(V if rest_V is None else rest_V, np.float64)
+    S = structural_springs(F).astype(np.int64)
+    X = flex_springs(F).astype(np.int64)
+    X = X[X[:, 0] != X[:, 1]]
+    pairs = np.vstack([S, X])
+    rest = np.linalg.norm(V[pairs[:, 1]] - V[pairs[:, 0]], axis=1)
+    k = np.concatenate([np.full(len(S), float(k_structural)), np.full(len(X), float(k_flex))])
+    is_flex = np.concatenate([np.zeros(len(S), bool), np.ones(len(X), bool)])
+    return Springs(pairs, rest, k, is_flex)
+
+
+def smoothness_force(V, springs: Springs, velocity=None, damping=0.0,
+                     rest_scale: float = 1.0) -> np.ndarray:
+    """Eq. (6): spring forces plus (optionally) damping.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Current vertex positions ``q``.
+    springs : Springs
+    velocity : (n, 3) float64, optional
+        ``qdot``; with ``damping`` adds ``-d_v qdot_v``.
+    damping : float or (n,) array
+        ``d_v``.
+    rest_scale : float
+        Multiplies every natural length (see :func:`scale_free_rest`).
+
+    Returns
+    -------
+    (n, 3) float64
+        Zero when every spring is at its natural length (and nothing moves).
+    """
+    V = np.asarray(V, np.float64)
+    P = springs.pairs
+    if P.size and P.max() >= len(V):
+        raise ForceInputError(f"springs reference vertex {P.max()} but the mesh has {len(V)} vertices")
+    d = V[P[:, 1]] - V[P[:, 0]]
+    L = np.linalg.norm(d, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.where(L[:, None] > 0, d / L[:, None], 0.0)
+    f = (springs.k * (L - float(rest_scale) * springs.rest))[:, None] * u        # force on pairs[:, 0]
+    n = len(V)
+    out = np.empty((n, 3))
+    for c in range(3):
+        out[:, c] = (np.bincount(P[:, 0], f[:, c], minlength=n)
+                     - np.bincount(P[:, 1], f[:, c], minlength=n))
+    if velocity is not None:
+        dv = np.asarray(damping, np.float64)
+        out -= (dv[:, None] if dv.ndim == 1 else dv) * np.asarray(velocity, np.float64)
+    return out
+
+
+def spring_energy(V, springs: Springs) -> float:
+    """``sum_j k_j (L_j - l_j)^2 / 2`` (the potential whose negative gradient is the spring part)."""
+    V = np.asarray(V, np.float64)
+    L = np.linalg.norm(V[springs.pairs[:, 1]] - V[springs.pairs[:, 0]], axis=1)
+    return float(0.5 * np.sum(springs.k * (L - springs.rest) ** 2))
+
+
+def scale_free_rest(V, springs: Springs) -> float:
+    """The factor that scales the natural lengths to the mesh's current size: the ratio of the
+    current to the rest mean length of the structural springs.
+
+    Used for the intra-frame deformation (frame 0), whose starting mesh (a visual hull) is
+    larger than the subject: with ``rest_scale = scale_free_rest(V, springs)`` a uniform
+    scaling of the mesh costs no spring energy, so the springs keep the mesh smooth and evenly
+    sampled without resisting its shrinking onto the surface.
+    """
+    V = np.asarray(V, np.float64)
+    s = ~springs.is_flex
+    P = springs.pairs[s]
+    L = np.linalg.norm(V[P[:, 1]] - V[P[:, 0]], axis=1)
+    r = float(springs.rest[s].mean()) if s.any() else 0.0
+    return float(L.mean() / r) if r > 0 else 1.0
