@@ -1,0 +1,335 @@
+"""Moving the elastic mesh along the forces (paper Sec. 2.4, steps 4.1-4.4): the force model
+that evaluates Eq. (1) for a mesh state, and the integrator shared by the intra-frame
+deformation (frame 0, :mod:`core.initial_mesh`) and the tracker.
+
+Integrator (the paper leaves it open; chosen and measured here)
+---------------------------------------------------------------
+A damped explicit integrator with velocity (semi-implicit Euler / heavy ball)::
+
+    u   <- momentum * u + step * e * F(q)        (F: Eq. (1), each force normalised)
+    u_v <- u_v * min(1, max_step * e / |u_v|)     (per-vertex displacement cap)
+    q   <- q + u
+
+with ``e`` the mean edge length of the mesh at the start. ``momentum = 1 - d dt`` is the
+velocity damping of Eq. (6)'s ``-d_v qdot_v`` term (``momentum=0`` is a plain damped gradient
+step). Because every force is divided by its largest magnitude (by the running maximum, see
+:class:`core.forces.ForceNormalizer`), ``|F| <= sum of the weights`` (= 1.0 for the paper's
+coefficients) and ``step`` is directly the largest displacement per iteration in edge lengths.
+Defaults: ``step = 0.5``, ``momentum = 0.5`` (so a force of constant direction moves a vertex by
+up to ``step / (1 - momentum) = 1`` edge length times its normalised magnitude per iteration),
+the cap ``max_step = 0.5`` edge lengths. Measured on the synthetic textured sphere (2,562
+vertices, start at 1.05 r): step 0.2 left the mesh at 1.009-1.014 r after 150 iterations,
+step 0.5 reaches 0.997 r within ~60 (see tools/bench_forces.py and the report).
+
+Stopping rule (step 4.4): the ``tol_percentile`` (99th) percentile of the vertex displacements
+of an iteration below ``tol`` (default 0.01) edge lengths for ``patience`` (3) consecutive
+iterations -> converged; otherwise stop at ``max_iterations``. Not the strict maximum: on the
+synthetic sphere a handful of vertices (texture discontinuities, vertices seen by two cameras
+only) keep trading F_e against F_i at ~0.1 edge lengths per iteration for ever while the 99th
+percentile falls below 0.01; ``tol_percentile=100`` is the strict rule.
+
+Divergence: non-finite positions, an edge longer than ``divergence_stretch`` (5) times the
+longest edge at the start, or a vertex farther than ``divergence_travel`` (0.5) times the
+bounding-box diagonal from where it started raise :class:`DivergenceError` naming the iteration
+and the reason.
+
+Refresh: visibility C_v, contour generators and V_empty are recomputed every ``refresh_every``
+(5) iterations (rendering the mesh is the most expensive step), vertex normals at every
+iteration.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .forces import FORCE_NAMES, ForceNormalizer, ForceWeights, Frame, total_force
+from .forces import photometric as _pe
+from .forces.drift import drift_force
+from .forces.inertia import inertia_force
+from .forces.repulsive import repulsive_force, ring_neighbourhood
+from .forces.silhouette import silhouette_force
+from .forces.smoothness import Springs, scale_free_rest, smoothness_force, springs_for_mesh
+from .mesh import edges as mesh_edges
+from .mesh import vertex_normals
+
+__all__ = ["DivergenceError", "IntegratorSettings", "MeshState", "ForceModel", "DeformResult",
+           "deform"]
+
+
+class DivergenceError(RuntimeError):
+    """The deformation blew up. ``iteration`` and ``reason`` say when and why; ``V`` holds the
+    last finite positions."""
+
+    def __init__(self, iteration: int, reason: str, V=None):
+        super().__init__(f"deformation diverged at iteration {iteration}: {reason}")
+        self.iteration = iteration
+        self.reason = reason
+        self.V = V
+
+
+@dataclass
+class IntegratorSettings:
+    """See the module docstring. Lengths are in mean edge lengths."""
+
+    step: float = 0.5
+    momentum: float = 0.5
+    max_step: float = 0.5
+    tol: float = 0.01
+    patience: int = 3
+    max_iterations: int = 200
+    refresh_every: int = 5
+    divergence_stretch: float = 5.0
+    divergence_travel: float = 0.5
+    percentile: float = 95.0
+    tol_percentile: float = 99.0
+
+
+@dataclass
+class MeshState:
+    """What is refreshed every few iterations: C_v, contour generators, V_empty."""
+
+    visible: np.ndarray            # (n, c) bool
+    contour: np.ndarray | None     # (n, c) bool or None when F_s is off
+    empty: np.ndarray              # (n,) bool
+
+    @property
+    def n_visible(self) -> np.ndarray:
+        return self.visible.sum(1)
+
+
+class ForceModel:
+    """Evaluates the six raw forces of a mesh state for one frame's deformation.
+
+    Parameters
+    ----------
+    F : (m, 3) int32
+        Faces (fixed topology).
+    rest_V : (n, 3) float64
+        The initial state; the springs' natural lengths and the mean edge length come from it.
+    frame : Frame
+        The observations at ``t+1`` (views with images and masks).
+    weights : ForceWeights
+        Forces with weight 0 are not evaluated.
+    springs : Springs, optional
+        Default: :func:`core.forces.smoothness.springs_for_mesh` of ``rest_V``.
+    reference : TextureStats, optional
+        C_v0 textures at ``t`` (:func:`core.forces.photometric.reference_textures`); None at
+        frame 0.
+    flow : (starts, ends) pair of (N, 3) arrays, optional
+        Motion-flow lines for F_d.
+    current, previous : (n, 3) arrays, optional
+        ``q^t`` and ``q^{t-1}`` for F_n (``previous = current`` at the first tracked frame).
+    drift_form, inertia_form : {"end", "paper"}
+        Line potentials, see :mod:`core.forces.drift`.
+    photometric : dict, optional
+        Keyword arguments for :func:`core.forces.photometric.photometric_force`.
+    visibility : dict, optional
+        Keyword arguments for :func:`core.visibility.visible_vertices` (e.g. ``scale=0.5``).
+    contour_radius : float
+        Pixels, for :func:`core.visibility.contour_generators`.
+    repulse_rings : int
+        Neighbourhood skipped by F_r.
+    scale_free_springs : bool
+        Scale the natural lengths to the mesh's current size at every evaluation
+        (:func:`core.forces.smoothness.scale_free_rest`; used for frame 0).
+    """
+
+    def __init__(self, F, rest_V, frame: Frame, weights: ForceWeights | None = None,
+                 springs: Springs | None = None, reference=None, flow=None, current=None,
+                 previous=None, drift_form: str = "end", inertia_form: str = "end",
+                 photometric: dict | None = None, visibility: dict | None = None,
+                 contour_radius: float = 1.0, repulse_rings: int = 3,
+                 scale_free_springs: bool = False):
+        self.F = np.asarray(F, np.int32)
+        rest_V = np.asarray(rest_V, np.float64)
+        self.n = len(rest_V)
+        self.frame = frame
+        self.weights = weights or ForceWeights()
+        self.springs = springs if springs is not None else springs_for_mesh(rest_V, self.F)
+        self.edges = mesh_edges(self.F)
+        self.edge_length = float(np.linalg.norm(rest_V[self.edges[:, 1]] - rest_V[self.edges[:, 0]],
+                                                axis=1).mean())
+        self.reference = reference
+        self.flow = flow
+        self.current = current
+        self.previous = previous
+        self.drift_form = drift_form
+        self.inertia_form = inertia_form
+        self.photometric_kw = dict(photometric or {})
+        self.visibility_kw = dict(visibility or {})
+        self.contour_radius = float(contour_radius)
+        self.repulse_rings = int(repulse_rings)
+        self.scale_free_springs = bool(scale_free_springs)
+        self._rings = None
+        self.timings: dict[str, list] = {}
+        w = self.weights.as_dict()
+        if w["drift"] and flow is None:
+            raise ValueError("drift weight is non-zero but no motion-flow lines were given")
+        if w["inertia"] and (current is None or previous is None):
+            raise ValueError("inertia weight is non-zero but q^t / q^{t-1} were not given")
+        if len(frame.views) == 0 and (w["photometric"] or w["silhouette"]):
+            raise ValueError(f"frame {frame.number}: no camera views to deform against")
+
+    def _time(self, name, t0):
+        self.timings.setdefault(name, []).append(time.perf_counter() - t0)
+
+    def refresh(self, V) -> MeshState:
+        """Recompute visibility, contour generators and V_empty at positions ``V``."""
+        from .visibility import contour_generators, render_depth, visible_vertices
+
+        t0 = time.perf_counter()
+        cams = self.frame.cameras
+        scale = self.visibility_kw.get("scale", 1.0)
+        depths = [render_depth(V, self.F, c, scale, cull_backfaces=True) for c in cams]
+        kw = {k: v for k, v in self.visibility_kw.items() if k != "scale"}
+        vis = visible_vertices(V, self.F, cams, depth_maps=depths, **kw)
+        contour = None
+        if self.weights.beta:
+            contour = np.stack([contour_generators(V, self.F, c, depth=d, radius=self.contour_radius)
+                                for c, d in zip(cams, depths)], axis=1)
+        self._time("refresh", t0)
+        return MeshState(vis, contour, ~vis.any(axis=1))
+
+    def forces(self, V, state: MeshState, velocity=None) -> tuple[dict, dict]:
+        """Raw (unnormalised) forces at ``V``: ``({name: (n, 3)}, extras)`` where extras holds
+        ``E_e`` (n,) and ``repulsion_pairs`` when those forces are on."""
+        w = self.weights.as_dict()
+        out, extra = {}, {}
+        normals = vertex_normals(V, self.F)
+        if w["photometric"]:
+            t0 = time.perf_counter()
+            out["photometric"], extra["E_e"] = _pe.photometric_force(
+                V, normals, self.frame.views, state.visible, self.edge_length,
+                reference=self.reference, **self.photometric_kw)
+            self._time("photometric", t0)
+        if w["silhouette"]:
+            t0 = time.perf_counter()
+            out["silhouette"] = silhouette_force(V, normals, self.frame.views, state.contour,
+                                                 state.visible)
+            self._time("silhouette", t0)
+        if w["smoothness"]:
+            t0 = time.perf_counter()
+            rs = scale_free_rest(V, self.springs) if self.scale_free_springs else 1.0
+            out["smoothness"] = smoothness_force(V, self.springs, rest_scale=rs)
+            self._time("smoothness", t0)
+        if w["drift"]:
+            t0 = time.perf_counter()
+            out["drift"], _ = drift_force(V, self.flow[0], self.flow[1], form=self.drift_form)
+            self._time("drift", t0)
+        if w["inertia"]:
+            t0 = time.perf_counter()
+            out["inertia"] = inertia_force(V, self.current, self.previous, form=self.inertia_form)
+            self._time("inertia", t0)
+        if w["repulsive"]:
+            t0 = time.perf_counter()
+            if self._rings is None:
+                self._rings = ring_neighbourhood(self.edges, self.n, self.repulse_rings)
+            out["repulsive"], extra["repulsion_pairs"] = repulsive_force(
+                V, state.empty, self.edges, self._rings)
+            self._time("repulsive", t0)
+        return out, extra
+
+
+@dataclass
+class DeformResult:
+    """Outcome of :func:`deform`."""
+
+    V: np.ndarray
+    iterations: int
+    converged: bool
+    displacement: list = field(default_factory=list)      # max |u| per iteration, edge lengths
+    displacement_percentile: list = field(default_factory=list)  # tol_percentile of |u|, same units
+    force_means: dict = field(default_factory=dict)       # name -> mean raw |F| at the last iteration
+    extras: dict = field(default_factory=dict)            # last E_e, repulsion pairs, ...
+    state: MeshState | None = None
+    seconds: float = 0.0
+    timings: dict = field(default_factory=dict)           # name -> total seconds
+
+
+def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
+           force_hook: Callable | None = None, callback: Callable | None = None) -> DeformResult:
+    """Deform ``V`` until the forces of ``model`` are in equilibrium (Sec. 2.4 step 4).
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Initial positions (not modified).
+    model : ForceModel
+    settings : IntegratorSettings
+    force_hook : callable, optional
+        ``force_hook(V, F_total, raw, state) -> F_total``, applied after Eq. (1) (step 4.2:
+        the texture propagation of Eq. (14) goes here).
+    callback : callable, optional
+        ``callback(iteration, V, max_displacement)`` after each iteration; returning True stops.
+
+    Returns
+    -------
+    DeformResult
+
+    Raises
+    ------
+    DivergenceError
+    """
+    s = settings or IntegratorSettings()
+    V = np.array(V, dtype=np.float64)
+    V_start = V.copy()
+    e = model.edge_length
+    E = model.edges
+    L0max = float(np.linalg.norm(V[E[:, 1]] - V[E[:, 0]], axis=1).max())
+    diag = float(np.linalg.norm(V.max(0) - V.min(0)))
+    u = np.zeros_like(V)
+    norm = ForceNormalizer(s.percentile)
+    t_start = time.perf_counter()
+    state = None
+    quiet = 0
+    result = DeformResult(V, 0, False)
+    raw, extra = {}, {}
+    for it in range(int(s.max_iterations)):
+        if state is None or it % max(1, s.refresh_every) == 0:
+            state = model.refresh(V)
+        raw, extra = model.forces(V, state)
+        Ft = total_force(raw, model.weights, norm) if raw else np.zeros_like(V)
+        if force_hook is not None:
+            Ft = force_hook(V, Ft, raw, state)
+        u = s.momentum * u + (s.step * e) * Ft
+        mag = np.linalg.norm(u, axis=1)
+        cap = s.max_step * e
+        over = mag > cap
+        u[over] *= (cap / mag[over])[:, None]
+        Vn = V + u
+        # divergence checks
+        if not np.all(np.isfinite(Vn)):
+            raise DivergenceError(it, "non-finite vertex positions (NaN or inf in the forces: "
+                                  + ", ".join(k for k, f in raw.items() if not np.all(np.isfinite(f)))
+                                  + ")", V)
+        Lmax = float(np.linalg.norm(Vn[E[:, 1]] - Vn[E[:, 0]], axis=1).max())
+        if Lmax > s.divergence_stretch * L0max:
+            raise DivergenceError(it, f"an edge stretched to {Lmax:.4g}, more than "
+                                  f"{s.divergence_stretch} x the longest initial edge ({L0max:.4g})", V)
+        travel = float(np.linalg.norm(Vn - V_start, axis=1).max())
+        if travel > s.divergence_travel * diag:
+            raise DivergenceError(it, f"a vertex travelled {travel:.4g}, more than "
+                                  f"{s.divergence_travel} x the bounding-box diagonal ({diag:.4g})", V)
+        V = Vn
+        mag = np.minimum(mag, cap)
+        dmax = float(mag.max(initial=0.0)) / e
+        dq = float(np.percentile(mag, s.tol_percentile)) / e if len(mag) else 0.0
+        result.displacement.append(dmax)
+        result.displacement_percentile.append(dq)
+        result.iterations = it + 1
+        if callback is not None and callback(it, V, dmax):
+            break
+        quiet = quiet + 1 if dq < s.tol else 0
+        if quiet >= s.patience:
+            result.converged = True
+            break
+    result.V = V
+    result.force_means = {k: float(np.linalg.norm(f, axis=1).mean()) for k, f in raw.items()}
+    result.extras = extra
+    result.state = state
+    result.seconds = time.perf_counter() - t_start
+    result.timings = {k: float(np.sum(v)) for k, v in model.timings.items()}
+    return result
