@@ -119,12 +119,15 @@ def render(V, F, camera: Camera, scale: float = 1.0, cull_backfaces: bool = Fals
     area2 = (x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0])
     # OpenCV axes with y down: a face seen from its outward side is clockwise on screen
     keep = (area2 < 0) if cull_backfaces else (area2 != 0)
+    pre = np.flatnonzero(keep)
+    fidx, area2 = fidx[pre], area2[pre]
+    x = [a[pre] for a in x]
+    y = [a[pre] for a in y]
     bx0 = np.maximum(np.ceil(np.minimum(np.minimum(x[0], x[1]), x[2])), 0)
     bx1 = np.minimum(np.floor(np.maximum(np.maximum(x[0], x[1]), x[2])), W - 1)
     by0 = np.maximum(np.ceil(np.minimum(np.minimum(y[0], y[1]), y[2])), 0)
     by1 = np.minimum(np.floor(np.maximum(np.maximum(y[0], y[1]), y[2])), H - 1)
-    keep &= (bx0 <= bx1) & (by0 <= by1)
-    sel = np.flatnonzero(keep)
+    sel = np.flatnonzero((bx0 <= bx1) & (by0 <= by1))
     if sel.size:
         fidx, area2 = fidx[sel], area2[sel]
         x = [a[sel] for a in x]
@@ -305,7 +308,8 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
 
 
 def contour_generators(V, F, camera: Camera, depth=None, scale: float = 1.0, radius: float = 1.0,
-                       require_contour_edge: bool = True, cull_backfaces: bool = False) -> np.ndarray:
+                       require_contour_edge: bool = True, cull_backfaces: bool = False,
+                       topology=None) -> np.ndarray:
     """Vertices whose projection lies on the contour of the mesh's own silhouette S_m,c.
 
     The paper's silhouette force acts on "contour generators", vertices whose projection v'
@@ -330,6 +334,9 @@ def contour_generators(V, F, camera: Camera, depth=None, scale: float = 1.0, rad
         The mesh's depth map from :func:`render_depth` (rendered at ``scale`` if not given).
     radius : float
         Distance (pixels of the depth map) from the silhouette boundary band.
+    topology : tuple, optional
+        ``core.mesh.edge_faces(F)``, computed once per mesh by callers that loop over cameras
+        or iterations (the topology never changes during tracking).
 
     Returns
     -------
@@ -345,11 +352,13 @@ def contour_generators(V, F, camera: Camera, depth=None, scale: float = 1.0, rad
     n = len(V)
     cand = np.ones(n, dtype=bool)
     if require_contour_edge:
-        E, faces, _, counts = edge_faces(F)
+        E, faces, _, counts = edge_faces(F) if topology is None else topology
         two = counts == 2
         a = V[F[:, 0]]
-        nf = np.cross(V[F[:, 1]] - a, V[F[:, 2]] - a)
-        front = np.einsum("ij,ij->i", nf, camera.center - a) > 0
+        e1, e2, to_c = V[F[:, 1]] - a, V[F[:, 2]] - a, camera.center - a
+        front = ((e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]) * to_c[:, 0]
+                 + (e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]) * to_c[:, 1]
+                 + (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) * to_c[:, 2]) > 0
         ce = two.copy()
         ce[two] = front[faces[two, 0]] != front[faces[two, 1]]
         cand = np.zeros(n, dtype=bool)
@@ -359,12 +368,16 @@ def contour_generators(V, F, camera: Camera, depth=None, scale: float = 1.0, rad
     band = (cv2.dilate(mask, k) != 0) & (cv2.erode(mask, k) == 0)
     if not band.any():
         return np.zeros(n, dtype=bool)
-    dist = cv2.distanceTransform((~band).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    r = int(np.floor(radius))
+    if r > 0:               # pixels within `radius` of the band (a disc of that radius)
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+        disc = (xx * xx + yy * yy <= radius * radius).astype(np.uint8)
+        band = cv2.dilate(band.astype(np.uint8), disc) != 0
     idx = np.flatnonzero(cand & (camera.depth(V) > 0))
     uv = pixel_coordinates(project_points(V[idx], camera), camera, D.shape)
     px, py = np.rint(uv[:, 0]), np.rint(uv[:, 1])
     inimg = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
     idx, px, py = idx[inimg], px[inimg].astype(np.int64), py[inimg].astype(np.int64)
     out = np.zeros(n, dtype=bool)
-    out[idx[dist[py, px] <= radius]] = True
+    out[idx[band[py, px]]] = True
     return out
