@@ -41,6 +41,8 @@ PREFIX = "emc_frame_"
 DIAGNOSTICS_PROP = "emc_diagnostics"
 #: Custom property marking the object as a tracked result.
 RESULT_PROP = "emc_track"
+#: Custom property: scene frame = capture frame + this (set by :func:`write_frame`).
+OFFSET_PROP = "emc_frame_offset"
 ACTION_SUFFIX = "_emc_track"
 _SLOTTED = bpy.app.version >= (4, 4, 0)
 
@@ -217,6 +219,7 @@ def write_frame(obj, frame: int, V, frame_offset: int = 0):
     kb.data.foreach_set("co", Vf.ravel())
     kb.value = 0.0
     _, _, fcurves = _shape_key_anim(obj)
+    obj[OFFSET_PROP] = int(frame_offset)
     _set_keys(fcurves, name, frame, int(frame) + int(frame_offset))
     obj.data.update()
     return kb
