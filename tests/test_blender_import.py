@@ -297,3 +297,25 @@ def test_cli_bad_input_exits_non_zero_with_a_message(addon, tmp_path):
                      "nope/{camera}.png", "--out", str(tmp_path / "x.blend")]) == 1
     assert not (tmp_path / "x.blend").exists()
     assert cli.main([]) == 2
+
+
+def test_sidebar_says_why_buttons_are_disabled(empty_scene, tmp_path):
+    from elastic_mesh_capture.addon.operators.export_cameras import export_reason
+    from elastic_mesh_capture.addon.panels import import_reason
+
+    s = empty_scene.emc
+    assert "Choose a capture" in import_reason(s)
+    s.capture_path = str(tmp_path / "missing")
+    assert "does not exist" in import_reason(s)
+    root, _ = write_capture(tmp_path / "cap", masks=False)
+    s.capture_path = str(root / "calibration.yaml")
+    assert "Images pattern" in import_reason(s)
+    s.images = "images/{camera}/{frame:04d}.png"
+    assert import_reason(s) == ""
+    s.capture_path = str(root)
+    s.images = ""
+    assert import_reason(s) == ""
+    assert "import a capture" in export_reason(bpy.context)
+    assert not bpy.ops.emc.export_cameras.poll()
+    assert bpy.ops.emc.import_capture(filepath=str(root)) == {"FINISHED"}
+    assert export_reason(bpy.context) == "" and bpy.ops.emc.export_cameras.poll()
