@@ -61,7 +61,8 @@ def mask_from_image(image, threshold: float = 0.5, channel: int | None = None,
         Fraction of the full range: foreground where the value is ``> threshold``.
     channel : int, optional
         Channel to threshold. Default: the image itself if single-channel, the alpha channel
-        for 2 (grey + alpha) or 4 (BGRA) channels, the mean of the channels for 3.
+        for 2 (grey + alpha) or 4 (BGRA) channels unless that alpha is constant (an opaque
+        image: then the colour channels), the mean of the channels for 3.
 
     Returns
     -------
@@ -77,10 +78,12 @@ def mask_from_image(image, threshold: float = 0.5, channel: int | None = None,
                 raise SilhouetteError(f"{_where(camera, frame)}mask image has {c} channels, "
                                       f"channel {channel} asked for")
             a = a[..., channel]
-        elif c in (2, 4):
+        elif c in (2, 4) and a[..., c - 1].min() != a[..., c - 1].max():
             a = a[..., c - 1]
-        elif c == 3:
-            return to_float(a).mean(axis=2) > threshold
+        elif c in (2, 3, 4):
+            # colour (or grey) mask; a constant alpha (an opaque RGBA PNG, as camera 2 of
+            # dome-lkB is) carries no silhouette, so the colour channels are used instead
+            return to_float(a[..., : max(1, c - 1) if c != 3 else 3]).mean(axis=2) > threshold
         else:
             raise SilhouetteError(f"{_where(camera, frame)}mask image with {c} channels")
     elif a.ndim != 2:

@@ -16,6 +16,10 @@ def test_mask_from_image_any_depth():
     bgra[..., :3] = 255                       # white everywhere: only alpha tells
     bgra[..., 3] = m * 255
     np.testing.assert_array_equal(S.mask_from_image(bgra), m)
+    # an opaque RGBA mask (constant alpha, like dome-lkB camera 2): the colour is the mask
+    opaque = np.dstack([m * 255] * 3 + [np.full(m.shape, 255)]).astype(np.uint8)
+    np.testing.assert_array_equal(S.mask_from_image(opaque), m)
+    np.testing.assert_array_equal(S.mask_from_image(opaque[..., [0, 3]]), m)   # grey + alpha
     # threshold is a fraction of the range: 16-bit value 30000 is below half, 40000 above
     v = np.array([[30000, 40000]], np.uint16)
     np.testing.assert_array_equal(S.mask_from_image(v), [[False, True]])
@@ -52,7 +56,7 @@ def test_chroma_key_on_dome_lkB():
 
     root = shared_data("dome-lkB")
     ious = []
-    for cam in (0, 5, 9, 10, 17):             # incl. both sides of the zero-padding change
+    for cam in (0, 2, 9, 10, 17):             # 2 is RGBA; 9/10 straddle the padding change
         img = cv2.imread(str(root / "images" / f"lkB_{cam + 1:05d}.png"))
         given = S.mask_from_image(cv2.imread(str(_dome_mask_path(root, cam)), cv2.IMREAD_UNCHANGED))
         fg = S.clean_mask(S.chroma_key(img), min_blob_area=2000, max_hole_area=100)
