@@ -65,14 +65,16 @@ def line_potential(q, s, e, form: str = "end"):
         raise ForceInputError(f"line potential form must be one of {_FORMS}, got {form!r}")
     q, s, e = (np.asarray(a, np.float64) for a in (q, s, e))
     p, t = nearest_points_on_segments(q, s, e)
+    u = e - s
+    uu = np.einsum("ij,ij->i", u, u)
+    before = np.einsum("ij,ij->i", q - s, u) < 0            # unclipped parameter < 0
     qp = q - p
     if form == "paper":
         E = np.sum((s - p) ** 2, 1) - np.sum(qp ** 2, 1)
-        inside = (t > 0) & (t < 1)
+        inside = (t < 1) & ~before & (uu > 0)
         grad = -2.0 * qp + 2.0 * (p - s) * inside[:, None]
     else:
         E = -np.sum((e - p) ** 2, 1) - np.sum(qp ** 2, 1)
-        before = t <= 0
         grad = np.where(before[:, None], 2.0 * (s - q), 2.0 * (e - q))
         # a degenerate line (s == e) is a point attractor either way
     return E, grad

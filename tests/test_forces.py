@@ -1,0 +1,258 @@
+"""Each force alone on a synthetic case with a known answer."""
+import numpy as np
+import pytest
+
+from _sphere_scene import sphere_frame
+from elastic_mesh_capture.core.forces import (ForceNormalizer, ForceWeights, View, normalize_max,
+                                              total_force, _contour_distance)
+from elastic_mesh_capture.core.forces.drift import drift_force, line_potential, nearest_lines
+from elastic_mesh_capture.core.forces.inertia import inertia_force, predict
+from elastic_mesh_capture.core.forces.photometric import photometric_energy, photometric_force
+from elastic_mesh_capture.core.forces.repulsive import repulsive_force, ring_neighbourhood
+from elastic_mesh_capture.core.forces.silhouette import silhouette_force
+from elastic_mesh_capture.core.forces.smoothness import (smoothness_force, spring_energy,
+                                                         springs_for_mesh)
+from elastic_mesh_capture.core.mesh import edges, icosphere, vertex_normals
+from elastic_mesh_capture.core.visibility import contour_generators, visible_vertices
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return sphere_frame(8, 1.0, width=200, height=150)
+
+
+@pytest.fixture(scope="module")
+def sphere3():
+    return icosphere(3, 1.0)
+
+
+# -- shared ----------------------------------------------------------------------------------
+def test_normalize_max_and_total_force():
+    f = np.array([[3.0, 4, 0], [0, 0, 1], [0, 0, 0]])
+    g = normalize_max(f)
+    assert np.isclose(np.linalg.norm(g, axis=1).max(), 1.0)
+    assert np.allclose(g[1], [0, 0, 0.2])
+    assert np.all(normalize_max(np.zeros((4, 3))) == 0)
+    w = ForceWeights()
+    assert w.as_dict()["photometric"] == 0.2 and w.as_dict()["repulsive"] == 0.2
+    F = total_force({"photometric": f, "smoothness": 2 * f}, w)
+    assert np.allclose(F, (0.2 + 0.15) * g)
+    F0 = total_force({"photometric": f, "smoothness": f}, ForceWeights(alpha=0.0))
+    assert np.allclose(F0, 0.15 * g)
+    with pytest.raises(ValueError, match="unknown force"):
+        total_force({"gravity": f})
+
+
+def test_normalizer_robust_and_running():
+    rng = np.random.default_rng(0)
+    f = rng.normal(size=(1000, 3))
+    f[0] *= 100                                             # an outlier
+    nz = ForceNormalizer()
+    g = nz("x", f)
+    mag = np.linalg.norm(g, axis=1)
+    assert np.isclose(mag.max(), 1.0) and np.median(mag) > 0.3   # bulk not crushed by the outlier
+    assert np.isclose(ForceNormalizer(100)("x", f)[0] @ ForceNormalizer(100)("x", f)[0], 1.0)
+    h = nz("x", f * 0.1)                                     # decays with the force (running max)
+    keep = np.linalg.norm(g, axis=1) < 0.999            # not clipped
+    assert np.allclose(h[keep], g[keep] * 0.1)
+
+
+def test_contour_distance_labels():
+    m = np.zeros((40, 50), bool)
+    m[10:30, 15:35] = True
+    d, near = _contour_distance(m)
+    assert d[20, 25] == pytest.approx(9.0)                   # 9 px to row 29 / column 34
+    assert tuple(near[20, 2]) == (15.0, 20.0)                # left of the box -> its left edge
+    assert d[10, 20] == 0 and m[near[5, 5, 1].astype(int), near[5, 5, 0].astype(int)]
+
+
+def test_view_rejects_bad_sizes(scene):
+    cam = scene.views[0].camera
+    with pytest.raises(ValueError, match="mask is"):
+        View(cam, scene.views[0].image, np.zeros((10, 10), bool))
+
+
+# -- smoothness ------------------------------------------------------------------------------
+def test_smoothness_zero_at_rest_and_restoring(sphere3):
+    V, F = sphere3
+    S = springs_for_mesh(V, F)
+    assert np.abs(smoothness_force(V, S)).max() < 1e-12
+    assert spring_energy(V, S) == 0
+    V2 = V.copy()
+    V2[0] *= 1.2                                            # pull one vertex outwards
+    f = smoothness_force(V2, S)
+    assert f[0] @ V[0] < 0                                   # pulled back in
+    # gradient check: F_i = -dE/dq for the spring part
+    h = 1e-6
+    for k in range(3):
+        Vp = V2.copy(); Vp[0, k] += h
+        Vm = V2.copy(); Vm[0, k] -= h
+        assert np.isclose(-(spring_energy(Vp, S) - spring_energy(Vm, S)) / (2 * h), f[0, k], rtol=1e-4)
+    # stiffer springs in a cluster: proportional force
+    S2 = S.stiffened(np.ones(len(V), bool), 3.0)
+    assert np.allclose(smoothness_force(V2, S2), 3 * f)
+    # damping term
+    vel = np.zeros_like(V); vel[5] = [1, 0, 0]
+    assert np.allclose(smoothness_force(V, S, vel, 0.5)[5], [-0.5, 0, 0])
+
+
+# -- drift / inertia -------------------------------------------------------------------------
+def test_line_potential_gradients_match_finite_differences():
+    rng = np.random.default_rng(1)
+    s = rng.normal(size=(50, 3)); e = s + rng.normal(size=(50, 3))
+    q = s + 0.5 * (e - s) + 0.3 * rng.normal(size=(50, 3))
+    for form in ("paper", "end"):
+        E, g = line_potential(q, s, e, form)
+        h = 1e-6
+        for k in range(3):
+            dq = np.zeros(3); dq[k] = h
+            num = (line_potential(q + dq, s, e, form)[0] - line_potential(q - dq, s, e, form)[0]) / (2 * h)
+            assert np.allclose(num, g[:, k], atol=1e-5)
+
+
+def test_drift_moves_vertex_along_its_line_to_the_end():
+    s = np.array([[0.0, 0, 0], [0, 5, 0]])
+    e = np.array([[1.0, 0, 0], [0, 5, 1]])
+    q = np.array([[0.2, 0.05, 0.0]])                          # near line 0, slightly off it
+    assert nearest_lines(q, s, e)[0] == 0
+    for form in ("end", "paper"):
+        x = q.copy()
+        for _ in range(200):
+            f, lines = drift_force(x, s, e, form=form)
+            x = x + 0.02 * f
+        assert np.allclose(x, [[1.0, 0, 0]], atol=1e-3), form
+    # the paper's literal potential is stationary exactly at the start; "end" is not
+    f_paper, _ = drift_force(s[:1], s, e, form="paper")
+    f_end, _ = drift_force(s[:1], s, e, form="end")
+    assert np.allclose(f_paper, 0) and f_end[0, 0] > 0
+
+
+def test_nearest_lines_exact_on_random_segments():
+    rng = np.random.default_rng(2)
+    s = rng.uniform(-1, 1, size=(300, 3)); e = s + 0.1 * rng.normal(size=(300, 3))
+    q = rng.uniform(-1, 1, size=(200, 3))
+    got = nearest_lines(q, s, e, spacing=0.02)
+    from elastic_mesh_capture.core.forces.drift import nearest_points_on_segments
+    d = np.stack([np.linalg.norm(q - nearest_points_on_segments(q, np.repeat(s[i:i + 1], 200, 0),
+                                                                np.repeat(e[i:i + 1], 200, 0))[0], axis=1)
+                  for i in range(300)], 1)
+    best = d.min(1)
+    assert np.allclose(d[np.arange(200), got], best, atol=1e-2)
+    assert np.mean(got == d.argmin(1)) > 0.95
+
+
+def test_inertia_pulls_towards_extrapolation():
+    prev = np.array([[0.0, 0, 0], [1, 1, 1]])
+    cur = np.array([[0.1, 0, 0], [1, 1, 1]])
+    assert np.allclose(predict(cur, prev), [[0.2, 0, 0], [1, 1, 1]])
+    f = inertia_force(cur, cur, prev)
+    assert f[0, 0] > 0 and np.allclose(f[0, 1:], 0) and np.allclose(f[1], 0)
+    x = cur.copy()
+    for _ in range(100):
+        x = x + 0.1 * inertia_force(x, cur, prev)
+    assert np.allclose(x[0], [0.2, 0, 0], atol=1e-4)
+
+
+# -- repulsive -------------------------------------------------------------------------------
+def _sheet(n, z, offset=0):
+    xs, ys = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    V = np.stack([xs.ravel(), ys.ravel(), np.full(n * n, z)], 1)
+    i = np.arange(n - 1)
+    a = (i[:, None] * n + i[None, :]).ravel()
+    F = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
+    return V, F + offset
+
+
+def test_repulsion_pushes_close_sheets_apart():
+    V1, F1 = _sheet(6, 0.0)
+    V2, F2 = _sheet(6, 0.5, offset=36)
+    V = np.vstack([V1, V2]); F = np.vstack([F1, F2])
+    E = edges(F)
+    empty = np.ones(len(V), bool)
+    f, pairs = repulsive_force(V, empty, E)
+    assert pairs > 0
+    assert np.all(f[:36, 2] <= 0) and np.all(f[36:, 2] >= 0)        # sheets pushed apart
+    assert f[:36, 2].min() < 0
+    # nothing among vertices some camera sees
+    f2, p2 = repulsive_force(V, np.zeros(len(V), bool), E)
+    assert p2 == 0 and np.all(f2 == 0)
+    # far sheets: nothing
+    V[36:, 2] = 3.0
+    assert repulsive_force(V, empty, E)[1] == 0
+
+
+def test_repulsion_never_between_geodesic_neighbours():
+    # a strip of 2 x 21 vertices (unit edges) folded into a hairpin at column 10: the two arms
+    # lie 0.5 apart. Columns 9 and 11 are 2 rings apart across the bend and closer than l_min;
+    # columns 5 and 15 are 10 rings apart.
+    cols = np.arange(21)
+    x = np.where(cols <= 10, cols, 20 - cols).astype(float)
+    z = np.where(cols <= 10, 0.0, 0.5)
+    V = np.array([[x[c], y, z[c]] for c in cols for y in (0.0, 1.0)])
+    a = 2 * cols[:-1]
+    F = np.concatenate([np.stack([a, a + 2, a + 3], 1), np.stack([a, a + 3, a + 1], 1)])
+    E = edges(F)
+    col = np.repeat(cols, 2)
+    empty = np.ones(len(V), bool)
+    f3, pairs3 = repulsive_force(V, empty, E, ring_neighbourhood(E, len(V), 3))
+    f1, pairs1 = repulsive_force(V, empty, E, ring_neighbourhood(E, len(V), 1))
+    assert pairs1 > pairs3 > 0
+    bend = np.isin(col, [9, 10, 11])
+    assert np.all(f3[bend] == 0)                                  # geodesic neighbours: no force
+    assert np.abs(f1[col == 9]).max() > 0                         # would repel without the skip
+    arm = col == 5
+    assert np.all(f3[arm, 2] < 0) and np.all(f3[col == 15, 2] > 0)  # the arms are pushed apart
+
+
+# -- silhouette ------------------------------------------------------------------------------
+def test_silhouette_pushes_contour_generators_out_to_a_bigger_disk(scene, sphere3):
+    V, F = sphere3
+    V = 0.95 * V                                               # mesh smaller than the observed disks
+    N = vertex_normals(V, F)
+    vis = visible_vertices(V, F, scene.cameras)
+    cg = np.stack([contour_generators(V, F, c) for c in scene.cameras], 1)
+    f = silhouette_force(V, N, scene.views, cg, vis)
+    on = (cg & vis).any(1)
+    fn = np.einsum("ij,ij->i", f, N)
+    assert on.sum() > 20
+    assert np.all(np.abs(fn[~on]) == 0)                        # interior vertices get nothing
+    assert np.mean(fn[on] > 0) > 0.95                          # contour generators pushed outwards
+    # parallel to the normal
+    assert np.allclose(np.linalg.norm(np.cross(f, N), axis=1), 0, atol=1e-12)
+    # the push is about the 5% radius gap (summed over the cameras that see it as contour)
+    per_cam = fn[on] / (cg & vis)[on].sum(1)
+    assert 0.02 < np.median(per_cam) < 0.08
+    # and inwards when the mesh is too big
+    V2 = 1.05 * V / 0.95
+    N2 = vertex_normals(V2, F)
+    vis2 = visible_vertices(V2, F, scene.cameras)
+    cg2 = np.stack([contour_generators(V2, F, c) for c in scene.cameras], 1)
+    fn2 = np.einsum("ij,ij->i", silhouette_force(V2, N2, scene.views, cg2, vis2), N2)
+    assert np.mean(fn2[(cg2 & vis2).any(1)] < 0) > 0.95
+
+
+# -- photometric -----------------------------------------------------------------------------
+def test_photometric_points_inward_from_inflated_sphere(scene, sphere3):
+    V, F = sphere3
+    e = float(np.linalg.norm(V[edges(F)[:, 1]] - V[edges(F)[:, 0]], axis=1).mean())
+    N = vertex_normals(V, F)
+    vis = visible_vertices(V, F, scene.cameras)
+    Fe, E = photometric_force(1.05 * V, N, scene.views, vis, e)
+    fn = np.einsum("ij,ij->i", Fe, N)
+    act = np.linalg.norm(Fe, axis=1) > 0
+    assert act.mean() > 0.5
+    assert np.mean(fn[act] < 0) > 0.8 and fn.mean() < 0
+    # E_e decreases as the mesh moves to the true radius, and is near zero there
+    Es = [photometric_energy(r * V, N, scene.views, vis, e).mean() for r in (1.05, 1.03, 1.01, 1.0)]
+    assert Es[0] > Es[1] > Es[2] > Es[3] and Es[3] < 0.1 * Es[0]
+    # reference textures (C_v0 terms) from the true surface keep the minimum at r
+    from elastic_mesh_capture.core.forces.photometric import reference_textures
+    ref = reference_textures(V, N, scene.views, vis, e)
+    E_ref = [photometric_energy(r * V, N, scene.views, vis, e, reference=ref).mean() for r in (1.05, 1.0)]
+    assert E_ref[1] < E_ref[0]
+
+
+def test_photometric_rejects_bad_visibility(scene, sphere3):
+    V, F = sphere3
+    with pytest.raises(ValueError, match="visibility has shape"):
+        photometric_force(V, vertex_normals(V, F), scene.views, np.ones((len(V), 3), bool), 0.1)
