@@ -111,14 +111,10 @@ def load_capture_input(path, images: str = "", masks: str = "", camera_offset: i
     if not images:
         raise CaptureError(f"{p}: a calibration file needs an images pattern "
                            "(e.g. images/{camera}/{frame:04d}.png)")
-    cap = capture_from_args(calibration=p, images=images, masks=None,
-                            camera_offset=int(camera_offset), frames=frames or None,
-                            fps=float(fps) if fps else 25.0, root=p.parent,
-                            name=p.stem, where=str(p))
-    if masks:
-        cap.masks = FrameSource(masks, root=p.parent, camera_offset=int(mask_camera_offset),
-                                kind="masks")
-    return cap
+    return capture_from_args(calibration=p, images=images, masks=masks or None,
+                             camera_offset=int(camera_offset), frames=frames or None,
+                             fps=float(fps) if fps else 25.0, root=p.parent,
+                             name=p.stem, where=str(p), mask_camera_offset=int(mask_camera_offset))
 
 
 def _is_capture_json(p: Path) -> bool:

@@ -8,6 +8,8 @@
       "masks": "masks/{camera}/{frame:04d}.png",   # optional
       "backgrounds": "plates/{camera}.png",        # optional background plates
       "camera_offset": 0,                          # optional, added to integer camera names
+      "mask_camera_offset": 0,                     # optional, for masks/backgrounds numbered
+      "background_camera_offset": 0,               #   differently (default: camera_offset)
       "frames": [0, 9],                            # optional inclusive range; else from images
       "fps": 24,                                   # optional
       "ground_truth": "ground_truth.npz"           # optional, synthetic captures only
@@ -169,7 +171,8 @@ def load_capture(path) -> Capture:
         raise CaptureError(f"{cfile}: expected a JSON object")
     root = cfile.parent
     known = {"calibration", "images", "masks", "backgrounds", "camera_offset", "frames", "fps",
-             "ground_truth", "name", "video_start"}
+             "ground_truth", "name", "video_start", "mask_camera_offset",
+             "background_camera_offset"}
     unknown = sorted(set(spec) - known)
     if unknown:
         raise CaptureError(f"{cfile}: unknown field(s) {', '.join(unknown)} "
@@ -180,6 +183,8 @@ def load_capture(path) -> Capture:
     return capture_from_args(
         calibration=root / spec["calibration"], images=spec["images"], masks=spec.get("masks"),
         backgrounds=spec.get("backgrounds"), camera_offset=spec.get("camera_offset", 0),
+        mask_camera_offset=spec.get("mask_camera_offset"),
+        background_camera_offset=spec.get("background_camera_offset"),
         frames=spec.get("frames"), fps=spec.get("fps", 25.0), root=root,
         ground_truth=spec.get("ground_truth"), name=spec.get("name", root.name),
         video_start=spec.get("video_start", 0), where=str(cfile))
@@ -187,8 +192,13 @@ def load_capture(path) -> Capture:
 
 def capture_from_args(calibration, images, masks=None, backgrounds=None, camera_offset=0,
                       frames=None, fps=25.0, root=".", ground_truth=None, name=None,
-                      video_start=0, where="command line") -> Capture:
-    """Build a :class:`Capture` from explicit fields (the command line's flags)."""
+                      video_start=0, where="command line", mask_camera_offset=None,
+                      background_camera_offset=None) -> Capture:
+    """Build a :class:`Capture` from explicit fields (the command line's flags).
+
+    ``mask_camera_offset`` and ``background_camera_offset`` default to ``camera_offset``; give
+    them when masks are numbered differently from images (dome-lkB: images from 1, masks from 0).
+    """
     root = Path(root)
     cal = Path(calibration)
     if not cal.is_absolute():
@@ -197,14 +207,16 @@ def capture_from_args(calibration, images, masks=None, backgrounds=None, camera_
         raise CaptureError(f"{where}: calibration {str(cal)!r} does not exist")
     rig = _load_rig(cal)
 
-    def src(pattern, kind):
+    def src(pattern, kind, offset):
         if pattern is None:
             return None
-        return FrameSource(pattern, root=root, camera_offset=int(camera_offset),
+        offset = camera_offset if offset is None else offset
+        return FrameSource(pattern, root=root, camera_offset=int(offset),
                            video_start=int(video_start), kind=kind)
 
-    cap = Capture(rig=rig, images=src(images, "images"), masks=src(masks, "masks"),
-                  backgrounds=src(backgrounds, "backgrounds"),
+    cap = Capture(rig=rig, images=src(images, "images", camera_offset),
+                  masks=src(masks, "masks", mask_camera_offset),
+                  backgrounds=src(backgrounds, "backgrounds", background_camera_offset),
                   frame_range=parse_frame_range(frames) if frames is not None else None,
                   fps=float(fps), root=root,
                   ground_truth=(root / ground_truth) if ground_truth else None,
