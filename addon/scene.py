@@ -28,7 +28,7 @@ from pathlib import Path
 import bpy
 
 from ..core.capture_file import Capture, CaptureError, capture_from_args, load_capture
-from ..core.frames import FootageError, FrameSource
+from ..core.frames import FootageError
 from . import cameras
 
 __all__ = ["ImportResult", "load_capture_input", "plan_import", "build_capture", "import_capture",
