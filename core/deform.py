@@ -291,6 +291,9 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
         if state is None or it % max(1, s.refresh_every) == 0:
             state = model.refresh(V)
         raw, extra = model.forces(V, state)
+        bad = [k for k, f in raw.items() if not np.all(np.isfinite(f))]
+        if bad:
+            raise DivergenceError(it, "non-finite values in the raw force(s) " + ", ".join(bad), V)
         Ft = total_force(raw, model.weights, norm) if raw else np.zeros_like(V)
         if force_hook is not None:
             Ft = force_hook(V, Ft, raw, state)
@@ -302,9 +305,7 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
         Vn = V + u
         # divergence checks
         if not np.all(np.isfinite(Vn)):
-            raise DivergenceError(it, "non-finite vertex positions (NaN or inf in the forces: "
-                                  + ", ".join(k for k, f in raw.items() if not np.all(np.isfinite(f)))
-                                  + ")", V)
+            raise DivergenceError(it, "non-finite vertex positions", V)
         Lmax = float(np.linalg.norm(Vn[E[:, 1]] - Vn[E[:, 0]], axis=1).max())
         if Lmax > s.divergence_stretch * L0max:
             raise DivergenceError(it, f"an edge stretched to {Lmax:.4g}, more than "
