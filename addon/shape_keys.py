@@ -156,6 +156,9 @@ def _key_fcurve(fcurves, name):
 def _set_keys(fcurves, name, frame, scene_frame):
     """Replace key ``name``'s F-curve with 0, 1, 0 at ``scene_frame - 1, +0, +1`` (LINEAR)."""
     fc, path = _key_fcurve(fcurves, name)
+    if fc is not None and not hasattr(fc.keyframe_points, "clear"):  # no clear() on old builds
+        fcurves.remove(fc)
+        fc = None
     if fc is None:
         fc = fcurves.new(path)
     else:
