@@ -47,7 +47,7 @@ import numpy as np
 
 from .forces import FORCE_NAMES, ForceNormalizer, ForceWeights, Frame, total_force
 from .forces import photometric as _pe
-from .forces.drift import drift_force
+from .forces.drift import FlowLines, drift_force
 from .forces.inertia import inertia_force
 from .forces.repulsive import repulsive_force, ring_neighbourhood
 from .forces.silhouette import silhouette_force
@@ -154,6 +154,7 @@ class ForceModel:
                                                 axis=1).mean())
         self.reference = reference
         self.flow = flow
+        self._flow_lines = FlowLines(flow[0], flow[1]) if flow is not None and self.weights.delta else None
         self.current = current
         self.previous = previous
         self.drift_form = drift_form
@@ -217,7 +218,8 @@ class ForceModel:
             self._time("smoothness", t0)
         if w["drift"]:
             t0 = time.perf_counter()
-            out["drift"], _ = drift_force(V, self.flow[0], self.flow[1], form=self.drift_form)
+            out["drift"], extra["drift_lines"] = drift_force(V, self.flow[0], self.flow[1], form=self.drift_form,
+                                                             flow_lines=self._flow_lines)
             self._time("drift", t0)
         if w["inertia"]:
             t0 = time.perf_counter()

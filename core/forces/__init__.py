@@ -73,10 +73,10 @@ def _contour_distance(mask: np.ndarray):
     src = (~inner).astype(np.uint8)
     dist, labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE,
                                                    labelType=cv2.DIST_LABEL_PIXEL)
-    # label k (1-based) is the k-th zero pixel of src in row-major order
     ys, xs = np.nonzero(inner)
-    lut = np.stack([xs, ys], axis=1).astype(np.float32)
-    nearest = lut[labels - 1]
+    lut = np.zeros((int(labels.max()) + 1, 2), np.float32)
+    lut[labels[ys, xs]] = np.stack([xs, ys], axis=1)
+    nearest = lut[labels]
     # distanceTransform's label nearest is exact but its distance is the mask approximation;
     # recompute the true Euclidean distance to the labelled pixel
     gy, gx = np.mgrid[0:H, 0:W].astype(np.float32)
@@ -99,7 +99,9 @@ class View:
 
     Derived data are computed on first use and cached: :attr:`gray`, :attr:`gradient`
     (image-gradient magnitude, for Eq. (13)), :attr:`contour_distance` and
-    :attr:`contour_nearest` (for the silhouette force).
+    :attr:`contour_nearest` (for the silhouette force; from
+    :func:`core.silhouettes.distance_to_contour`, whose contour is the inner boundary with
+    8-neighbours, with a private 4-neighbour fallback for masks it refuses, e.g. a full frame).
     """
 
     camera: Camera

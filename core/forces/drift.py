@@ -41,7 +41,7 @@ from scipy.spatial import cKDTree
 
 from . import ForceInputError
 
-__all__ = ["nearest_points_on_segments", "line_potential", "nearest_lines", "drift_force",
+__all__ = ["FlowLines", "nearest_points_on_segments", "line_potential", "nearest_lines", "drift_force",
            "drift_energy"]
 
 _FORMS = ("end", "paper")
@@ -88,46 +88,58 @@ def _default_spacing(s):
     return 0.5 * m if m > 0 else 1.0
 
 
-def nearest_lines(q, starts, ends, spacing: float | None = None, k: int = 8) -> np.ndarray:
-    """Index (n,) of the line of ``starts -> ends`` nearest to each point of ``q``.
+class FlowLines:
+    """The lines L of Eq. (7) with a cKDTree over points sampled along them, built once per
+    frame and reused by every iteration's nearest-line search.
 
     Parameters
     ----------
-    q : (n, 3)
     starts, ends : (N, 3)
-        The lines L (Eq. (7)).
     spacing : float, optional
         Sampling step along the lines (world units); see the module docstring.
-    k : int
-        Candidate samples examined per point.
     """
-    q = np.asarray(q, np.float64)
-    s = np.asarray(starts, np.float64)
-    e = np.asarray(ends, np.float64)
-    if s.shape != e.shape or s.ndim != 2 or s.shape[1] != 3 or len(s) == 0:
-        raise ForceInputError(f"flow lines need matching non-empty (N, 3) starts and ends, "
-                              f"got {s.shape} and {e.shape}")
-    h = _default_spacing(s) if spacing is None else float(spacing)
-    L = np.linalg.norm(e - s, axis=1)
-    m = np.ceil(L / h).astype(np.int64) + 1                 # samples per line, ends included
-    line = np.repeat(np.arange(len(s)), m)
-    first = np.concatenate([[0], np.cumsum(m)[:-1]])
-    j = np.arange(len(line)) - np.repeat(first, m)
-    t = np.where(m[line] > 1, j / np.maximum(m[line] - 1, 1), 0.0)
-    samples = s[line] + t[:, None] * (e - s)[line]
-    kk = int(min(k, len(samples)))
-    _, idx = cKDTree(samples).query(q, k=kk)
-    idx = idx.reshape(len(q), kk)
-    cand = line[idx]                                         # (n, kk) candidate lines
-    qq = np.repeat(q, kk, axis=0)
-    c = cand.ravel()
-    p, _ = nearest_points_on_segments(qq, s[c], e[c])
-    d2 = np.sum((qq - p) ** 2, 1).reshape(len(q), kk)
-    return cand[np.arange(len(q)), np.argmin(d2, axis=1)]
+
+    def __init__(self, starts, ends, spacing: float | None = None):
+        s = np.asarray(starts, np.float64)
+        e = np.asarray(ends, np.float64)
+        if s.shape != e.shape or s.ndim != 2 or s.shape[1] != 3 or len(s) == 0:
+            raise ForceInputError(f"flow lines need matching non-empty (N, 3) starts and ends, "
+                                  f"got {s.shape} and {e.shape}")
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(e))):
+            raise ForceInputError("flow lines contain NaN or inf")
+        self.starts, self.ends = s, e
+        h = _default_spacing(s) if spacing is None else float(spacing)
+        L = np.linalg.norm(e - s, axis=1)
+        m = np.ceil(L / h).astype(np.int64) + 1             # samples per line, ends included
+        line = np.repeat(np.arange(len(s)), m)
+        first = np.concatenate([[0], np.cumsum(m)[:-1]])
+        j = np.arange(len(line)) - np.repeat(first, m)
+        t = np.where(m[line] > 1, j / np.maximum(m[line] - 1, 1), 0.0)
+        self.sample_line = line
+        self.tree = cKDTree(s[line] + t[:, None] * (e - s)[line])
+
+    def nearest(self, q, k: int = 8) -> np.ndarray:
+        """Index (n,) of the line nearest to each point of ``q`` (exact segment distance among
+        the lines of the ``k`` nearest samples)."""
+        q = np.asarray(q, np.float64)
+        kk = int(min(k, self.tree.n))
+        _, idx = self.tree.query(q, k=kk)
+        cand = self.sample_line[np.asarray(idx).reshape(len(q), kk)]
+        qq = np.repeat(q, kk, axis=0)
+        c = cand.ravel()
+        p, _ = nearest_points_on_segments(qq, self.starts[c], self.ends[c])
+        d2 = np.sum((qq - p) ** 2, 1).reshape(len(q), kk)
+        return cand[np.arange(len(q)), np.argmin(d2, axis=1)]
+
+
+def nearest_lines(q, starts, ends, spacing: float | None = None, k: int = 8) -> np.ndarray:
+    """Index (n,) of the line of ``starts -> ends`` nearest to each point of ``q``
+    (:class:`FlowLines` built and queried once)."""
+    return FlowLines(starts, ends, spacing).nearest(q, k)
 
 
 def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None,
-                lines: np.ndarray | None = None):
+                lines: np.ndarray | None = None, flow_lines: "FlowLines | None" = None):
     """Eq. (9): ``F_d(v) = grad E_d(q_v)`` on the nearest flow line.
 
     Parameters
@@ -142,6 +154,8 @@ def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None
         Line sampling step for the nearest-line search.
     lines : (n,) int, optional
         Use these line indices instead of searching (e.g. ``arange(n)``: each vertex's own).
+    flow_lines : FlowLines, optional
+        The same lines with their search tree prebuilt (pass it when iterating).
 
     Returns
     -------
@@ -153,7 +167,7 @@ def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None
     s = np.asarray(starts, np.float64)
     e = np.asarray(ends, np.float64)
     if lines is None:
-        lines = nearest_lines(V, s, e, spacing)
+        lines = (flow_lines or FlowLines(s, e, spacing)).nearest(V)
     lines = np.asarray(lines, np.int64)
     _, g = line_potential(V, s[lines], e[lines], form)
     return g, lines

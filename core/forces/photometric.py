@@ -107,6 +107,12 @@ def patch_offsets(size: int = 3):
     return np.stack([a.ravel(), b.ravel()], axis=1)
 
 
+def _distort(x, y, d):
+    """OpenCV's distortion of normalised coordinates (the model of :mod:`core.capture`)."""
+    from ..capture import _distort_normalized
+    return _distort_normalized(x, y, d)
+
+
 def _remap(image, u, v):
     import cv2
 
@@ -151,19 +157,33 @@ def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
     q = np.asarray(V, np.float64)[idx]
     n = np.asarray(normals, np.float64)[idx]
     t1, t2 = tangent_frames(n)
-    g = patch_offsets(size) * float(spacing)                  # (s, 2)
-    h = np.asarray(normal_offsets, np.float64)                # (m,)
+    g = (patch_offsets(size) * float(spacing)).astype(np.float32)      # (s, 2)
+    h = np.asarray(normal_offsets, np.float32)                        # (m,)
     k, m, s = len(idx), len(h), len(g)
-    pts = (q[:, None, None, :] + h[None, :, None, None] * n[:, None, None, :]
-           + g[None, None, :, 0, None] * t1[:, None, None, :]
-           + g[None, None, :, 1, None] * t2[:, None, None, :])          # (k, m, s, 3)
-    uv = cam.project(pts.reshape(-1, 3))
+    # compose the samples in camera coordinates (float32): X = Q + h N + a T1 + b T2
+    R = cam.R
+    Qc = (q @ R.T + cam.t).astype(np.float32)
+    Nc, T1c, T2c = ((x @ R.T).astype(np.float32) for x in (n, t1, t2))
+    base = Qc[:, None, :] + h[None, :, None] * Nc[:, None, :]         # (k, m, 3)
+    tang = g[None, :, 0, None] * T1c[:, None, :] + g[None, :, 1, None] * T2c[:, None, :]  # (k, s, 3)
+    Xc = base[:, :, None, :] + tang[:, None, :, :]                    # (k, m, s, 3)
+    Xc = Xc.reshape(-1, 3)
+    z = Xc[:, 2]
+    front = z > 1e-9
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = Xc[:, 0] / z
+        y = Xc[:, 1] / z
+    if cam.has_distortion:
+        x, y = _distort(x.astype(np.float64), y.astype(np.float64), cam.dist)
+    K = cam.K
+    u = (K[0, 0] * x + K[0, 1] * y + K[0, 2]).astype(np.float32)
+    v = (K[1, 1] * y + K[1, 2]).astype(np.float32)
     H, W = view.mask.shape
-    inside = (np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1)
-              & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1))
+    inside = front & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    u[~inside] = -10.0
+    v[~inside] = -10.0
     ok = inside.reshape(k, m * s).all(1)
-    uv = np.nan_to_num(uv, nan=-10.0)
-    val = _remap(view.image, uv[:, 0].astype(np.float32), uv[:, 1].astype(np.float32))
+    val = _remap(view.image, u, v)
     tex = val.reshape(k, m, s, 3)
     if normalize == "zncc":
         tex = tex - tex.mean(axis=2, keepdims=True)
