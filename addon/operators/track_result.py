@@ -58,7 +58,7 @@ class EMC_OT_load_track(bpy.types.Operator, ImportHelper):
                              description="Create a new result object instead of writing onto the active one")
 
     def execute(self, context):
-        from ..core.track_io import load_track
+        from ...core.track_io import load_track
 
         path = Path(bpy.path.abspath(self.filepath))
         try:
