@@ -6,9 +6,10 @@ registration order: properties before the operators and panels that use them;
 unregistration runs in reverse).
 """
 from . import cli, panels, properties
-from .operators import about, export_cameras, import_capture, look_through
+from .operators import about, export_cameras, import_capture, look_through, track_result
 
-_MODULES = (properties, about, import_capture, export_cameras, look_through, panels, cli)
+_MODULES = (properties, about, import_capture, export_cameras, look_through, track_result,
+            panels, cli)
 
 
 def register():

@@ -10,8 +10,34 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
+NODE_TOOLS = ROOT / ".cache" / "node"
+
+
+def ensure_node_tools(quiet: bool = False) -> bool:
+    """Install the Khronos glTF validator (npm ``gltf-validator``) into .cache/node on first use.
+
+    Returns False (and the GLB validation tests skip, saying why) when npm is not available.
+    """
+    if (NODE_TOOLS / "node_modules" / "gltf-validator").exists():
+        return True
+    import shutil
+
+    if shutil.which("npm") is None or shutil.which("node") is None:
+        if not quiet:
+            print("emc: node/npm not found; the glTF validator tests will be skipped", file=sys.stderr)
+        return False
+    NODE_TOOLS.mkdir(parents=True, exist_ok=True)
+    print("emc: installing the Khronos glTF validator (npm gltf-validator) into .cache/node ...",
+          file=sys.stderr)
+    rc = subprocess.call(["npm", "install", "--silent", "--no-audit", "--no-fund", "--prefix",
+                          str(NODE_TOOLS), "gltf-validator@2.0.0-dev.3.10"],
+                         stdout=subprocess.DEVNULL)
+    return rc == 0
+
+
 def _test(argv):
     """Run the test suite (pytest), passing any extra arguments through."""
+    ensure_node_tools()
     return subprocess.call([sys.executable, "-m", "pytest", *argv], cwd=ROOT)
 
 
