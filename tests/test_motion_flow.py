@@ -94,10 +94,11 @@ def test_mesh_graph_smoothing_and_different_counts():
     rng = np.random.default_rng(3)
     Y = rng.normal(size=(4000, 3))
     Y /= np.linalg.norm(Y, axis=1, keepdims=True)
-    Y = Y * [0.6, 0.4, 1.0] + [0.02, 0.03, -0.04]
+    t = np.array([0.03, 0.02, -0.02])
+    Y = Y * [0.6, 0.4, 1.0] + t
     _, ends, _ = motion_flow(V, Y, F)
     d = (ends - V).mean(axis=0)
-    np.testing.assert_allclose(d, [0.02, 0.03, -0.04], atol=0.01)
+    assert np.linalg.norm(d - t) < 0.25 * np.linalg.norm(t), d
 
 
 def test_point_normals_of_a_sphere():
