@@ -283,7 +283,7 @@ def _solve_rigid(A, Xc, damping):
     return u
 
 
-def motion_flow(X, Y, faces=None, *, iterations: int = 24, sigma_start: float | None = None,
+def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | None = None,
                 sigma_end: float = 1.5, rigid_sigma: float = 16.0, coarse_sigma: float = 4.0,
                 tau: float = 3.0, damping: float = 0.05, damping_fine: float = 0.3, smooth_k: int = 8,
                 spacing: float | None = None, seed: int = 0, callback=None):
@@ -306,7 +306,7 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 24, sigma_start: float | 
         edge graph (surface neighbourhoods: limbs touching in space but not on the mesh do not
         share motion); otherwise the k-nearest-neighbour graph of ``X``.
     iterations : int
-        Number of iterations (default 24).
+        Number of iterations (default 16; 24 gains < 1 % of accuracy in the tests).
     sigma_start, sigma_end : float
         Gaussian neighbourhood width of the first and last iteration, in units of
         ``spacing``; geometric in between. ``sigma_start`` defaults to a quarter of the
