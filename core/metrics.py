@@ -180,18 +180,23 @@ class _TriangleIndex:
 
     Conservative by construction. A triangle ``T`` with centroid ``c_T`` and bounding radius
     ``r_T = max_i |v_i - c_T|`` is never nearer to ``p`` than ``|p - c_T| - r_T``. Triangles
-    are grouped into levels of similar ``r_T`` (level 0: ``r_T <= 2 median``, level l: up to
-    ``2**(l+1) median``), each with its own tree and ``r_max``, so that a few large triangles
-    do not loosen the bound for all. Per level:
+    are grouped into levels of similar ``r_T`` (level 0: ``r_T <= sqrt(2) median``, level l:
+    up to ``2**((l+1)/2) median``), each with its own tree and ``r_max``, so that a few large
+    triangles do not loosen the bound for all. Levels are visited from the smallest
+    triangles up, sharing the running upper bound ``u`` on each point's distance; a later
+    level is skipped for a point when its nearest centroid is ``>= u + r_max`` away. Per
+    level:
 
     1. the ``k`` nearest centroids are found; the nearest ``_FIRST`` are evaluated exactly,
-       giving an upper bound ``u`` on the distance (shared over levels);
+       improving ``u``;
     2. the other candidates are evaluated exactly only when ``|p - c_T| - r_T <= u`` (others
        cannot be nearer);
     3. every triangle of the level not among the ``k`` has ``|p - c_T| >= d_k`` (the k-th
-       centroid distance) and so lies at least ``d_k - r_max`` away; points with
-       ``u > d_k - r_max`` are queried again with ``k`` doubled until the bound holds or ``k``
-       is the whole level (brute force).
+       centroid distance) and so lies at least ``d_k - r_max`` away. For points with
+       ``u > d_k - r_max`` the centroids within ``u + r_max`` are counted
+       (``query_ball_point(return_length=True)``) and that many (rounded up to a power of
+       two) are evaluated as in 1-2; since ``u`` only decreases, that set holds every triangle
+       that could be nearer.
 
     The answer is therefore the exact closest point, not a heuristic.
     """
@@ -207,7 +212,7 @@ class _TriangleIndex:
         self.r = r
         med = float(np.median(r))
         if med > 0:
-            lev = np.maximum(0, np.ceil(np.log2(np.maximum(r, 1e-300) / (2 * med)))).astype(int)
+            lev = np.maximum(0, np.ceil(2 * np.log2(np.maximum(r, 1e-300) / (2 ** 0.5 * med)))).astype(int)
         else:
             lev = np.zeros(len(F), dtype=int)
         self.levels = []
@@ -225,43 +230,62 @@ class _TriangleIndex:
                                             self.TC[:, ff])[2]
         return out
 
+    def _round(self, PT, P, rows, kk, ids, tree, best_d2, best_f):
+        """Evaluate the ``kk`` nearest centroids of ``rows`` of one level (with pruning).
+
+        Returns the k-th centroid distance of each row.
+        """
+        dk, fk = tree.query(P[rows], k=kk, workers=-1)
+        dk = dk.reshape(len(rows), kk)
+        f = ids[fk.reshape(len(rows), kk)]
+        d2 = np.full((len(rows), kk), np.inf)
+        k0 = min(self._FIRST, kk)
+        d2[:, :k0] = self._d2(PT, np.repeat(rows, k0), f[:, :k0].ravel()).reshape(len(rows), k0)
+        u = np.sqrt(np.minimum(d2[:, :k0].min(axis=1), best_d2[rows]))
+        if kk > k0:
+            lb = dk[:, k0:] - self.r[f[:, k0:]]
+            i, j = np.nonzero(lb <= (u * (1 + 1e-12) + 1e-300)[:, None])
+            d2[i, j + k0] = self._d2(PT, rows[i], f[i, j + k0])
+        j = np.argmin(d2, axis=1)
+        dj = d2[np.arange(len(rows)), j]
+        better = dj < best_d2[rows]
+        best_d2[rows[better]] = dj[better]
+        best_f[rows[better]] = f[np.arange(len(rows)), j][better]
+        return dk[:, -1]
+
     def query(self, P, k: int = 16):
         n = len(P)
         PT = np.ascontiguousarray(P.T)
         best_d2 = np.full(n, np.inf)
         best_f = np.zeros(n, dtype=np.int64)
-        for ids, tree, r_max in self.levels:
+        for level, (ids, tree, r_max) in enumerate(self.levels):
             m = len(ids)
-            todo = np.arange(n)
             kk = max(1, min(int(k), m))
-            while todo.size:
-                still = []
-                step = max(1, _PAIR_BUDGET // kk)
-                for s in range(0, len(todo), step):
-                    rows = todo[s:s + step]
-                    dk, fk = tree.query(P[rows], k=kk, workers=-1)
-                    dk = dk.reshape(len(rows), kk)
-                    f = ids[fk.reshape(len(rows), kk)]
-                    d2 = np.full((len(rows), kk), np.inf)
-                    k0 = min(self._FIRST, kk)
-                    rr = np.repeat(rows, k0)
-                    d2[:, :k0] = self._d2(PT, rr, f[:, :k0].ravel()).reshape(len(rows), k0)
-                    u = np.sqrt(np.minimum(d2[:, :k0].min(axis=1), best_d2[rows]))
-                    if kk > k0:
-                        lb = dk[:, k0:] - self.r[f[:, k0:]]
-                        i, j = np.nonzero(lb <= (u * (1 + 1e-12) + 1e-300)[:, None])
-                        d2[i, j + k0] = self._d2(PT, rows[i], f[i, j + k0])
-                    j = np.argmin(d2, axis=1)
-                    dj = d2[np.arange(len(rows)), j]
-                    better = dj < best_d2[rows]
-                    best_d2[rows[better]] = dj[better]
-                    best_f[rows[better]] = f[np.arange(len(rows)), j][better]
-                    if kk < m:
-                        still.append(rows[np.sqrt(best_d2[rows]) > dk[:, -1] - r_max])
-                if kk >= m or not still:
-                    break
-                todo = np.concatenate(still)
-                kk = min(kk * 2, m)
+            step = max(1, _PAIR_BUDGET // kk)
+            fail = []
+            cand = np.arange(n)
+            if level:           # skip points the level's nearest centroid already rules out
+                d1 = tree.query(P, k=1, workers=-1)[0]
+                cand = np.flatnonzero(d1 - r_max < np.sqrt(best_d2))
+            for s in range(0, len(cand), step):
+                rows = cand[s:s + step]
+                dkk = self._round(PT, P, rows, kk, ids, tree, best_d2, best_f)
+                if kk < m:
+                    fail.append(rows[np.sqrt(best_d2[rows]) > dkk - r_max])
+            todo = np.concatenate(fail) if fail else np.zeros(0, dtype=np.int64)
+            if todo.size == 0:
+                continue
+            # certificate: every centroid within u + r_max must be among the evaluated ones, so
+            # query as many as the ball holds (rounded up to a power of two, at most m); since
+            # u only decreases, one more round suffices.
+            radius = np.sqrt(best_d2[todo]) * (1 + 1e-12) + r_max
+            cnt = np.asarray(tree.query_ball_point(P[todo], radius, return_length=True, workers=-1))
+            kneed = np.minimum(m, 2 ** np.ceil(np.log2(np.maximum(cnt, kk + 1))).astype(np.int64))
+            for kb in np.unique(kneed):
+                grp = todo[kneed == kb]
+                step = max(1, _PAIR_BUDGET // int(kb))
+                for s in range(0, len(grp), step):
+                    self._round(PT, P, grp[s:s + step], int(kb), ids, tree, best_d2, best_f)
         q, b, d2 = _closest_on_triangles(PT, self.TA[:, best_f], self.TB[:, best_f], self.TC[:, best_f])
         return q.T, best_f, b.T, np.sqrt(d2)
 
@@ -361,7 +385,8 @@ def sample_surface(V, F, n: int, seed: int = 0):
     return P, f.astype(np.int64), b
 
 
-def surface_distance(V_a, F_a, V_b, F_b, samples: int = 50_000, seed: int = 0) -> dict:
+def surface_distance(V_a, F_a, V_b, F_b, samples: int = 30_000, seed: int = 0,
+                     include_vertices: bool = False) -> dict:
     """Two-sided point-to-surface distance between two triangle meshes.
 
     ``samples`` points are drawn uniformly by area on each mesh (:func:`sample_surface`, fixed
@@ -378,6 +403,9 @@ def surface_distance(V_a, F_a, V_b, F_b, samples: int = 50_000, seed: int = 0) -
         Samples per mesh.
     seed : int
         Sampling seed (mesh B uses ``seed + 1``).
+    include_vertices : bool
+        Also measure from every vertex of each mesh (for ``hausdorff`` only; the means use the
+        area-uniform samples). Costs as many queries again as there are vertices.
 
     Returns
     -------
@@ -386,8 +414,9 @@ def surface_distance(V_a, F_a, V_b, F_b, samples: int = 50_000, seed: int = 0) -
         ``mean_ba``: mean distance from B's samples to A's surface (completeness);
         ``mean``: ``(mean_ab + mean_ba) / 2``;
         ``rms``: root mean square over both sample sets pooled;
-        ``hausdorff``: the largest distance seen over both sample sets *and both vertex sets*
-        (a lower bound on the true Hausdorff distance, tight as ``samples`` grows).
+        ``hausdorff``: the largest distance seen over both sample sets (and both vertex sets
+        with ``include_vertices``): a lower bound on the true Hausdorff distance, tight as
+        ``samples`` grows.
         All in world units.
     """
     V_a, F_a = _check_mesh(V_a, F_a, "mesh A")
@@ -395,9 +424,11 @@ def surface_distance(V_a, F_a, V_b, F_b, samples: int = 50_000, seed: int = 0) -
     Pa = sample_surface(V_a, F_a, samples, seed)[0]
     Pb = sample_surface(V_b, F_b, samples, seed + 1)[0]
     ia, ib = _TriangleIndex(V_a, F_a), _TriangleIndex(V_b, F_b)
-    dab = ib.query(np.vstack([Pa, V_a[np.unique(F_a)]]))[3]
-    dba = ia.query(np.vstack([Pb, V_b[np.unique(F_b)]]))[3]
-    sa, sb = dab[:len(Pa)], dba[:len(Pb)]
+    if include_vertices:
+        Pa, Pb = np.vstack([Pa, V_a[np.unique(F_a)]]), np.vstack([Pb, V_b[np.unique(F_b)]])
+    dab = ib.query(Pa)[3]
+    dba = ia.query(Pb)[3]
+    sa, sb = dab[:samples], dba[:samples]
     mean_ab, mean_ba = float(sa.mean()), float(sb.mean())
     return dict(mean_ab=mean_ab, mean_ba=mean_ba, mean=0.5 * (mean_ab + mean_ba),
                 rms=float(np.sqrt((np.sum(sa ** 2) + np.sum(sb ** 2)) / (len(sa) + len(sb)))),
