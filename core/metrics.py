@@ -689,12 +689,17 @@ def _pixel_surface_barycentrics(V, F, faces, uv, camera: Camera):
 
 
 def _bilinear(img, uv) -> np.ndarray:
+    """Bilinear samples (N, C) of ``img`` (H, W, C) float32 at pixel coordinates ``uv`` (N, 2)."""
     import cv2
 
-    mx = np.ascontiguousarray(uv[:, 0], dtype=np.float32).reshape(-1, 1)
-    my = np.ascontiguousarray(uv[:, 1], dtype=np.float32).reshape(-1, 1)
-    out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(len(uv), -1)
+    n = len(uv)
+    cols = 4096                                 # cv2.remap wants maps below 32767 per side
+    rows = max(1, -(-n // cols))
+    maps = np.zeros((2, rows * cols), dtype=np.float32)
+    maps[:, :n] = uv.T
+    out = cv2.remap(img, maps[0].reshape(rows, cols), maps[1].reshape(rows, cols),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(rows * cols, -1)[:n]
 
 
 def texture_error(V_t, V_t1, F, rig: Sequence[Camera], images_t, images_t1, *,

@@ -300,3 +300,13 @@ def test_stopwatch_and_peak_memory():
     except OSError:
         pytest.skip("no /proc/self/status to compare with")
     assert abs(peak - hwm) < 0.05 * hwm + 2, (peak, hwm)
+
+
+def test_texture_error_of_a_still_scene_is_zero_with_many_pixels():
+    # one camera, > 32767 covered pixels (cv2.remap's map size limit must be handled)
+    cam = look_at([3.0, 0, 0], W=256, H=256, f=330.0, name="solo")
+    V, F = M.icosphere(4)
+    img = _photograph(cam, np.eye(3))
+    r = MT.texture_error(V, V, F, [cam], {"solo": img}, {"solo": img}, details=True)
+    assert r["pixels"] > 32767
+    assert r["mse"] < 0.05
