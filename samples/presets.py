@@ -222,14 +222,14 @@ def kimono_subject(density: float = 1.0, T: int = 10):
     arm_info = []
     for side in (1, -1):  # left (+x), right (-x)
         S = np.array([0.16 * side, 0.0, 1.36])
-        dirn = np.array([np.cos(np.radians(40)) * side, 0.0, -np.sin(np.radians(40))])
+        dirn = np.array([np.cos(np.radians(20)) * side, 0.0, -np.sin(np.radians(20))])
         L = 0.62
         arm = geo.tube(S, S + L * dirn, _rounded(lambda s: 0.045 - 0.01 * s, 4), na(30), na(16),
                        uv_rect=(2 / 3, 0, 1 / 3, 1), part=2, pole_inset=0.5, up=(0, 1, 0))
         down = np.cross(dirn, [0, side, 0])  # perpendicular to the arm, in the frontal plane
         down = down if down[2] < 0 else -down
-        a0 = S + 0.04 * dirn + 0.075 * down
-        sleeve = geo.tube(a0, a0 + 0.40 * dirn, _rounded(lambda s: 0.125 + 0 * s, 5), na(36), na(32),
+        a0 = S + 0.04 * dirn + 0.09 * down
+        sleeve = geo.tube(a0, a0 + 0.42 * dirn, _rounded(lambda s: 0.14 + 0 * s, 5), na(36), na(32),
                           uv_rect=(1 / 3, 0, 1 / 3, 1), part=1, squash=(1.0, 0.42),
                           pole_inset=0.4, up=(0, 1, 0))
         tubes += [arm, sleeve]
@@ -256,7 +256,7 @@ def kimono_subject(density: float = 1.0, T: int = 10):
             isl = slice(starts[3 + 2 * k], starts[4 + 2 * k])
             elbow = S + 0.5 * L * dirn
             fwd = np.array([0.0, 1.0, 0.0])
-            raise_ = (0.25 + 0.3 * np.sin(w2 + (0 if side > 0 else np.pi / 2))) * side
+            raise_ = (-0.1 + 0.35 * np.sin(w2 + (0 if side > 0 else np.pi / 2))) * side
             flex = 0.5 * (1 - np.cos(w2 * (1.0 if side > 0 else 1.5)))
             heads = np.stack([S, elbow])
             Rl = np.stack([geo.rotation(fwd, raise_), geo.rotation(fwd, flex * side)])

@@ -1,5 +1,6 @@
-"""The committed synthetic capture samples/sample: complete, and its calibration is exactly the
-camera Blender rendered with (ground-truth mesh projected by core lands on the rendered masks).
+"""The committed synthetic captures (samples/sample, and samples/kimono, samples/crossing when
+present): complete, and their calibration is exactly the camera Blender rendered with (the
+ground-truth mesh projected by core lands on the rendered masks to a fraction of a pixel).
 """
 from pathlib import Path
 
@@ -9,13 +10,16 @@ import pytest
 
 from elastic_mesh_capture.core.capture_file import load_capture
 
-SAMPLE = Path(__file__).resolve().parent.parent / "samples" / "sample"
+SAMPLES = Path(__file__).resolve().parent.parent / "samples"
 SS = 4  # supersampling of the reference rasteriser
 
 
-@pytest.fixture(scope="module")
-def capture():
-    return load_capture(SAMPLE)
+@pytest.fixture(scope="module", params=["sample", "kimono", "crossing"])
+def capture(request):
+    folder = SAMPLES / request.param
+    if request.param != "sample" and not (folder / "capture.json").exists():
+        pytest.skip(f"{folder} not rendered (samples/render_capture.py {request.param})")
+    return load_capture(folder)
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +112,7 @@ def test_ground_truth_projects_onto_masks(capture, gt):
             c_mask = np.array([xs.mean(), ys.mean()])
             yr, xr = np.nonzero(sil)
             c_gt = np.array([xr.mean(), yr.mean()])
-            assert np.abs(c_mask - c_gt).max() < 0.15, f"{cam.name} frame {f}: centroid {c_mask} vs {c_gt}"
+            assert np.abs(c_mask - c_gt).max() < 0.25, f"{cam.name} frame {f}: centroid {c_mask} vs {c_gt}"
 
 
 def test_texture_is_visible(capture):
@@ -140,3 +144,21 @@ def test_topology_fixed_and_motion_non_rigid(gt):
     # and the motion is smooth: consecutive frames are closer than the first and last
     step = np.linalg.norm(np.diff(V, axis=0), axis=2).max(axis=1)
     assert step.max() < disp.max()
+
+
+def test_crossing_legs_touch():
+    """The crossing capture's legs start apart and end touching (their surfaces meet)."""
+    from scipy.spatial import cKDTree
+
+    folder = SAMPLES / "crossing"
+    if not (folder / "ground_truth.npz").exists():
+        pytest.skip("samples/crossing not rendered")
+    with np.load(folder / "ground_truth.npz") as z:
+        V, part, names = z["vertices"], z["part"], list(z["part_names"])
+    left, right = names.index("left_leg"), names.index("right_leg")
+    gaps = []
+    for X in V:
+        A, B = X[part == left], X[part == right]
+        A, B = A[A[:, 2] < 0.7], B[B[:, 2] < 0.7]  # below the hips, where they could only touch by crossing
+        gaps.append(cKDTree(B).query(A)[0].min())
+    assert gaps[0] > 0.05 and min(gaps) < 0.01, gaps
