@@ -181,7 +181,7 @@ def load_capture(path) -> Capture:
         if req not in spec:
             raise CaptureError(f"{cfile}: field {req!r} is required")
     return capture_from_args(
-        calibration=root / spec["calibration"], images=spec["images"], masks=spec.get("masks"),
+        calibration=spec["calibration"], images=spec["images"], masks=spec.get("masks"),
         backgrounds=spec.get("backgrounds"), camera_offset=spec.get("camera_offset", 0),
         mask_camera_offset=spec.get("mask_camera_offset"),
         background_camera_offset=spec.get("background_camera_offset"),

@@ -262,8 +262,9 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
     model : ForceModel
     settings : IntegratorSettings
     force_hook : callable, optional
-        ``force_hook(V, F_total, raw, state) -> F_total``, applied after Eq. (1) (step 4.2:
-        the texture propagation of Eq. (14) goes here).
+        ``force_hook(V, F_total, raw, state, extras) -> F_total``, applied after Eq. (1)
+        (step 4.2: the texture propagation of Eq. (14) goes here). ``extras`` holds this
+        iteration's ``E_e`` when F_e is on.
     callback : callable, optional
         ``callback(iteration, V, max_displacement)`` after each iteration; returning True stops.
 
@@ -298,7 +299,7 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
             raise DivergenceError(it, "non-finite values in the raw force(s) " + ", ".join(bad), V)
         Ft = total_force(raw, model.weights, norm) if raw else np.zeros_like(V)
         if force_hook is not None:
-            Ft = force_hook(V, Ft, raw, state)
+            Ft = force_hook(V, Ft, raw, state, extra)
         u = s.momentum * u + (s.step * e) * Ft
         mag = np.linalg.norm(u, axis=1)
         cap = s.max_step * e

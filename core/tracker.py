@@ -1,0 +1,489 @@
+"""The heterogeneous deformation model (paper Sec. 2.4): the frame-to-frame tracking loop.
+
+For frame ``t = first`` the initial elastic mesh is built (:mod:`core.initial_mesh`: the visual
+hull deformed by F_e, F_s and F_i, or a given template fitted the same way). Then for every
+following frame ``t+1``:
+
+2. *Motion vectors.* The visual hull of ``t+1`` is carved (:mod:`core.visual_hull`) and the mesh
+   vertices at ``t`` are registered onto its vertices (:func:`core.motion_flow.motion_flow`),
+   giving the flow lines of F_d. The inertia prediction ``2 q^t - q^{t-1}`` (Eq. 10) gives F_n.
+3. *Classification by motion* (2.3.1). The flow lines are clustered
+   (:func:`core.classify.classify_motion`); each rigid cluster's flow ends are replaced by one
+   common rotation and translation (:func:`core.classify.rigidify`) and the springs inside it
+   are made ``stiffen`` times stiffer. Choice: only the flow lines are clustered; the inertia
+   prediction is already a per-vertex extrapolation and is left as it is.
+4. *Deformation.* :func:`core.deform.deform` moves the vertices along Eq. (1) until equilibrium;
+   at every iteration, step 4.2 applies the texture classification (2.3.2): vertices whose
+   texture is significant by Eq. (13) lead their geodesic surroundings by Eq. (14)
+   (:func:`core.classify.propagate_forces`). Significance is re-evaluated whenever visibility
+   is refreshed.
+5. The result is the shape at ``t+1``; the vertex displacements are the motion.
+
+Choices the paper leaves open, made here (and measured in BENCHMARKS.md):
+
+* The springs' natural lengths are those of the initial elastic mesh (frame ``first``) for the
+  whole track, so the mesh keeps its intrinsic shape and errors do not accumulate in the rest
+  state.
+* The C_v0 textures of Eq. (3) are sampled once per frame at the mesh of ``t`` in the images of
+  ``t`` (:func:`core.forces.photometric.reference_textures`).
+* ``T`` of Eq. (13) is ``texture_threshold`` in the units of :attr:`core.forces.View.gradient`
+  (grey levels in [0, 1] per pixel); the neighbourhood of Eq. (14) extends
+  ``propagation_radius`` mean edge lengths and D_g is measured in mean edge lengths.
+
+The tracker never reads files: it is handed frames by a ``get_frame(number) -> Frame`` callable
+(:class:`core.observations.FrameLoader` for captures on disk). :func:`track` is a generator of
+per-frame results; :func:`run` adds checkpoints, the track file and the diagnostics file.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from . import classify as _cls
+from .deform import DivergenceError, ForceModel, IntegratorSettings, deform
+from .forces import Frame, ForceWeights
+from .forces import photometric as _pe
+from .forces.smoothness import Springs, springs_for_mesh
+from .initial_mesh import fit_template, initial_mesh
+from .mesh import edges as mesh_edges
+from .mesh import vertex_normals
+from .metrics import self_intersection_count, silhouette_iou
+from .motion_flow import motion_flow
+from .visibility import render_depth, visible_vertices
+from .visual_hull import HullError, visual_hull_mesh
+
+__all__ = ["TrackerSettings", "FrameResult", "TrackError", "initial_state", "track_frame",
+           "track", "run"]
+
+
+class TrackError(RuntimeError):
+    """Tracking stopped at a frame; ``frame`` names it, ``done`` holds the frames finished."""
+
+    def __init__(self, message: str, frame: int | None = None, done=()):
+        super().__init__(message)
+        self.frame = frame
+        self.done = list(done)
+
+
+@dataclass
+class TrackerSettings:
+    """Every parameter of a tracking run (all saved with the checkpoint's parameter hash).
+
+    Lengths are in mean edge lengths of the mesh unless stated otherwise.
+    """
+
+    weights: ForceWeights = field(default_factory=ForceWeights)
+    integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=80))
+    initial_integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=150))
+    vertices: int = 5000                 # frame-0 mesh vertex count (visual hull remeshed)
+    hull_resolution: int = 96            # voxels along the hull's longest side
+    hull_tolerance: int = 0              # cameras that may reject a hull voxel (bad masks)
+    flow_hull_resolution: int = 64       # per-frame hulls for the motion flow
+    visibility_scale: float = 0.5        # depth maps at this fraction of the image size
+    drift_form: str = "end"              # see core.forces.drift
+    inertia_form: str = "end"            # see core.forces.inertia
+    classify_motion: bool = True         # 2.3.1 on/off
+    stiffen: float = _cls.DEFAULT_STIFFEN_FACTOR
+    texture_propagation: bool = True     # 2.3.2 / Eq. (14) on/off
+    texture_threshold: float = 0.02      # T of Eq. (13)
+    propagation_radius: float = 3.0      # Eq. (14) neighbourhood, mean edge lengths
+    iou_supersample: int = 2             # pixel coverage of the diagnostic IoU
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrackerSettings":
+        d = dict(d)
+        if "weights" in d and isinstance(d["weights"], dict):
+            d["weights"] = ForceWeights(**d["weights"])
+        for k in ("integrator", "initial_integrator"):
+            if k in d and isinstance(d[k], dict):
+                d[k] = IntegratorSettings(**d[k])
+        return cls(**d)
+
+
+@dataclass
+class FrameResult:
+    """One finished frame: positions (n, 3) float64 and its diagnostics dict."""
+
+    frame: int
+    V: np.ndarray
+    diagnostics: dict
+    faces: np.ndarray | None = None   # set on the first frame (the initial mesh) only
+
+
+@dataclass
+class _State:
+    F: np.ndarray
+    rest: np.ndarray          # initial elastic mesh (springs' natural lengths)
+    V: np.ndarray             # q^t
+    V_prev: np.ndarray        # q^{t-1}
+    frame: Frame | None       # observations at t (None after a resume until re-read)
+    frame_number: int
+
+
+def _frame_iou(V, F, frame: Frame, supersample: int) -> dict:
+    return {v.camera.name: float(silhouette_iou(V, F, v.camera, v.mask, supersample))
+            for v in frame.views}
+
+
+def _masks_rig(frame: Frame):
+    from .capture import Rig
+
+    return [v.mask for v in frame.views], Rig(frame.cameras)
+
+
+def initial_state(frame: Frame, settings: TrackerSettings, template=None, log=None):
+    """Step 1: the initial elastic mesh of the first frame.
+
+    Parameters
+    ----------
+    frame : Frame
+        The first frame's observations.
+    settings : TrackerSettings
+    template : (V, F) pair, optional
+        A mesh to fit instead of the visual hull (in calibration world units).
+
+    Returns
+    -------
+    (V, F, diagnostics)
+    """
+    t0 = time.perf_counter()
+    masks, rig = _masks_rig(frame)
+    if template is None:
+        try:
+            Vh, Fh = visual_hull_mesh(masks, rig, target_vertices=settings.vertices,
+                                      resolution=settings.hull_resolution,
+                                      tolerance=settings.hull_tolerance, frame=frame.number)
+        except HullError as e:
+            raise TrackError(f"frame {frame.number}: visual hull failed: {e}", frame.number) from e
+        t_hull = time.perf_counter() - t0
+        V, F, diag = initial_mesh(Vh, Fh, frame, weights=ForceWeights.intra_frame(
+            settings.weights.alpha, settings.weights.beta, settings.weights.gamma),
+            iterations=settings.initial_integrator.max_iterations,
+            settings=settings.initial_integrator,
+            visibility={"scale": settings.visibility_scale})
+    else:
+        Vt, Ft = template
+        t_hull = 0.0
+        V, F, diag = fit_template(np.asarray(Vt, np.float64), np.asarray(Ft, np.int32), frame,
+                                  weights=ForceWeights.intra_frame(
+                                      settings.weights.alpha, settings.weights.beta,
+                                      settings.weights.gamma),
+                                  iterations=settings.initial_integrator.max_iterations,
+                                  settings=settings.initial_integrator,
+                                  visibility={"scale": settings.visibility_scale})
+    d = {"frame": int(frame.number), "stage": "initial",
+         "source": "template" if template is not None else "visual_hull",
+         "vertices": int(len(V)), "faces": int(len(F)),
+         "seconds": time.perf_counter() - t0, "stage_seconds": {"visual_hull": t_hull},
+         "cameras": [c.name for c in frame.cameras]}
+    for k in ("iterations", "converged", "force_means", "E_e_mean"):
+        if k in diag:
+            d[k] = diag[k]
+    d["silhouette_iou"] = _frame_iou(V, F, frame, settings.iou_supersample)
+    d["self_intersections"] = int(self_intersection_count(V, F))
+    return np.asarray(V, np.float64), np.asarray(F, np.int32), d
+
+
+def _gradient_strength(V, views, visible) -> np.ndarray:
+    """||grad p_{v,c}|| (n, c): the image-gradient magnitude at each vertex's projection."""
+    n = len(V)
+    G = np.zeros((n, len(views)))
+    for j, view in enumerate(views):
+        idx = np.nonzero(visible[:, j])[0]
+        if idx.size == 0:
+            continue
+        uv = view.camera.project(V[idx])
+        u = np.clip(np.rint(uv[:, 0]), 0, view.camera.width - 1).astype(np.intp)
+        v = np.clip(np.rint(uv[:, 1]), 0, view.camera.height - 1).astype(np.intp)
+        G[idx, j] = view.gradient[v, u]
+    return G
+
+
+def _visibility(V, F, frame: Frame, scale: float) -> np.ndarray:
+    depths = [render_depth(V, F, c, scale, cull_backfaces=True) for c in frame.cameras]
+    return visible_vertices(V, F, frame.cameras, depth_maps=depths)
+
+
+class _TextureLeader:
+    """Step 4.2: Eq. (13) significance and Eq. (14) propagation, as a deform() force hook."""
+
+    def __init__(self, F, V_t, frame_t: Frame, vis_t, frame_t1: Frame, settings: TrackerSettings,
+                 edge_length: float):
+        self.F = F
+        self._views = frame_t1.views
+        self.settings = settings
+        self.unit = edge_length
+        self.radius = settings.propagation_radius * edge_length
+        self.G_t = _gradient_strength(V_t, frame_t.views, vis_t)
+        self.vis_t = vis_t
+        self.graph = _cls.surface_graph(V_t, F)
+        self._state_id = None
+        self.significant = np.zeros(len(V_t), bool)
+        self.counts = []
+
+    def __call__(self, V, Ft, raw, state, extra):
+        if id(state) != self._state_id:
+            self._state_id = id(state)
+            E_e = extra.get("E_e")
+            if E_e is None:
+                self.significant = np.zeros(len(V), bool)
+            else:
+                G1 = _gradient_strength(V, self._views, state.visible)
+                gmin = _cls.min_gradient_strength(G1, state.visible, self.G_t, self.vis_t)
+                self.significant = _cls.texture_significance(gmin, E_e, self.settings.texture_threshold)
+            self.counts.append(int(self.significant.sum()))
+        if not self.significant.any():
+            return Ft
+        return _cls.propagate_forces(Ft, self.significant, V, self.F, self.radius,
+                                     unit=self.unit, graph=self.graph)
+
+
+def track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0: Springs,
+                cancel=None) -> FrameResult:
+    """Steps 2 to 5 for one frame: deform the mesh of ``t`` (``state``) onto ``frame`` (t+1)."""
+    t0 = time.perf_counter()
+    F = state.F
+    w = settings.weights
+    stages = {}
+    V_t = state.V
+    edges = mesh_edges(F)
+    e = float(np.linalg.norm(V_t[edges[:, 1]] - V_t[edges[:, 0]], axis=1).mean())
+
+    # 2. motion vectors: F_d from the hull of t+1, F_n from Eq. (10)
+    flow = None
+    if w.delta:
+        ts = time.perf_counter()
+        masks, rig = _masks_rig(frame)
+        try:
+            Vh, _ = visual_hull_mesh(masks, rig, target_vertices=None,
+                                     resolution=settings.flow_hull_resolution,
+                                     tolerance=settings.hull_tolerance, frame=frame.number)
+        except HullError as err:
+            raise TrackError(f"frame {frame.number}: visual hull failed: {err}", frame.number) from err
+        stages["visual_hull"] = time.perf_counter() - ts
+        ts = time.perf_counter()
+        starts, ends, _ = motion_flow(V_t, Vh, faces=F)
+        stages["motion_flow"] = time.perf_counter() - ts
+        flow = (starts, ends)
+
+    # 3. classification by motion
+    springs = springs0
+    n_clusters = 0
+    if settings.classify_motion and flow is not None:
+        ts = time.perf_counter()
+        labels = _cls.classify_motion(flow[0], flow[1])
+        n_clusters = int(labels.max() + 1) if labels.size and labels.max() >= 0 else 0
+        if n_clusters:
+            flow = (flow[0], _cls.rigidify(flow[0], flow[1], labels))
+            k = _cls.stiffen_springs(springs0.k, springs0.pairs, labels, settings.stiffen)
+            springs = Springs(springs0.pairs, springs0.rest, k, springs0.is_flex)
+        stages["classify"] = time.perf_counter() - ts
+
+    # C_v0 textures at t
+    ts = time.perf_counter()
+    reference, leader = None, None
+    if w.alpha and state.frame is not None:
+        vis_t = _visibility(V_t, F, state.frame, settings.visibility_scale)
+        reference = _pe.reference_textures(V_t, vertex_normals(V_t, F), state.frame.views, vis_t, e)
+        if settings.texture_propagation:
+            leader = _TextureLeader(F, V_t, state.frame, vis_t, frame, settings, e)
+    stages["reference"] = time.perf_counter() - ts
+
+    # 4. deform
+    model = ForceModel(F, V_t, frame, w, springs=springs, reference=reference, flow=flow,
+                       current=V_t, previous=state.V_prev, drift_form=settings.drift_form,
+                       inertia_form=settings.inertia_form,
+                       visibility={"scale": settings.visibility_scale})
+    callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
+    res = deform(V_t, model, settings.integrator, force_hook=leader, callback=callback)
+    stages.update({k: float(v) for k, v in res.timings.items()})
+    stages["deform"] = res.seconds
+
+    ts = time.perf_counter()
+    diag = {"frame": int(frame.number), "stage": "track", "iterations": int(res.iterations),
+            "converged": bool(res.converged),
+            "force_means": res.force_means,
+            "rigid_clusters": n_clusters,
+            "textured_vertices": int(leader.counts[-1]) if leader is not None and leader.counts else 0,
+            "repulsion_pairs": int(res.extras.get("repulsion_pairs", 0) or 0),
+            "cameras": [c.name for c in frame.cameras],
+            "silhouette_iou": _frame_iou(res.V, F, frame, settings.iou_supersample)}
+    diag["self_intersections"] = int(self_intersection_count(res.V, F))
+    stages["diagnostics"] = time.perf_counter() - ts
+    diag["stage_seconds"] = stages
+    diag["seconds"] = time.perf_counter() - t0
+    return FrameResult(int(frame.number), res.V, diag)
+
+
+def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings | None = None,
+          template=None, resume=None, cancel=None, log=None) -> Iterator[FrameResult]:
+    """Track a mesh through ``frames`` (increasing frame numbers), yielding each finished frame.
+
+    Parameters
+    ----------
+    get_frame : callable
+        ``get_frame(number) -> Frame``.
+    frames : sequence of int
+    settings : TrackerSettings
+    template : (V, F), optional
+        Fit this mesh at the first frame instead of building it from the visual hull.
+    resume : dict, optional
+        ``{"frame", "V", "V_prev", "faces", "rest"}`` of the last finished frame: tracking
+        continues with the frame after it (frames up to it are not yielded again).
+    cancel : threading.Event, optional
+        When set, the current frame's deformation stops and no further frame starts.
+
+    Yields
+    ------
+    FrameResult
+        The first result of a fresh run is the initial mesh; it alone carries ``faces``.
+
+    Raises
+    ------
+    TrackError
+        When a frame cannot be observed, its hull fails or its deformation diverges.
+    """
+    settings = settings or TrackerSettings()
+    frames = [int(f) for f in frames]
+    if not frames:
+        raise TrackError("no frames to track")
+    if resume is None:
+        first = get_frame(frames[0])
+        V, F, d = initial_state(first, settings, template, log)
+        state = _State(F, V.copy(), V, V.copy(), first, frames[0])
+        yield FrameResult(frames[0], V, d, faces=F)
+        todo = frames[1:]
+    else:
+        F = np.asarray(resume["faces"], np.int32)
+        V = np.asarray(resume["V"], np.float64)
+        state = _State(F, np.asarray(resume["rest"], np.float64), V,
+                       np.asarray(resume["V_prev"], np.float64), None, int(resume["frame"]))
+        todo = [f for f in frames if f > int(resume["frame"])]
+        if todo:
+            try:
+                state.frame = get_frame(int(resume["frame"]))
+            except Exception as e:  # the frame of t is only needed for the C_v0 textures
+                if log:
+                    log(f"frame {resume['frame']}: not re-read for resuming ({e}); "
+                        "its textures are skipped for the next frame")
+    springs0 = springs_for_mesh(state.rest, F)
+    for f in todo:
+        if cancel is not None and cancel.is_set():
+            return
+        frame = get_frame(f)
+        try:
+            res = track_frame(state, frame, settings, springs0, cancel)
+        except DivergenceError as e:
+            raise TrackError(f"frame {f}: {e}", f) from e
+        if cancel is not None and cancel.is_set():
+            return
+        state = _State(F, state.rest, res.V, state.V, frame, f)
+        yield res
+
+
+def _digest(*arrays) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def run(get_frame, frames, out, settings: TrackerSettings | None = None, template=None,
+        resume: bool = True, cancel=None, progress=None, log=None) -> dict:
+    """Track and write ``out`` (track.npz), its diagnostics JSON and a checkpoint per frame.
+
+    An interrupted or failed run keeps what is done: the checkpoint (resumed by the next call
+    with the same parameters) and, on a failure, a track file holding the finished frames.
+
+    Parameters
+    ----------
+    progress : callable, optional
+        ``progress(done, total, FrameResult)`` after every frame.
+
+    Returns
+    -------
+    dict
+        ``{"track": Path, "diagnostics": Path, "frames": [...], "resumed_from": int or None,
+        "complete": bool}``.
+    """
+    from . import track_io
+
+    settings = settings or TrackerSettings()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    frames = [int(f) for f in frames]
+    params = {"settings": settings.as_dict(), "first_frame": frames[0],
+              "template": None if template is None else _digest(*template)}
+    h = track_io.params_hash(params)
+    ck_dir = track_io.checkpoint_dir(out)
+    ck = track_io.read_checkpoint(ck_dir, h) if resume else None
+    if not resume:
+        track_io.clear_checkpoint(ck_dir)
+    diags, done_frames, resumed_from = [], [], None
+    resume_state = None
+    diag_path = track_io.diagnostics_path(out)
+    if ck is not None:
+        resumed_from = ck.frame
+        done_frames = [int(f) for f in ck.frames_done]
+        if diag_path.exists():
+            try:
+                old = track_io.load_diagnostics(diag_path)["frames"]
+                diags = [d for d in old if d.get("frame") in set(done_frames)]
+            except Exception:
+                diags = []
+        resume_state = {"frame": ck.frame, "V": ck.V, "V_prev": ck.V_prev, "faces": ck.faces,
+                        "rest": ck.extra.get("rest", ck.V)}
+        if log:
+            log(f"resuming after frame {ck.frame} ({len(done_frames)} frames done, checkpoint {ck_dir})")
+    total = len(frames)
+    meta = {"settings": settings.as_dict(), "params_hash": h}
+    rest = None if resume_state is None else resume_state["rest"]
+    faces = None if resume_state is None else resume_state["faces"]
+    prev_V = None if resume_state is None else resume_state["V"]
+    error = None
+
+    def finish(complete):
+        if done_frames:
+            V_all = ck_state_vertices()
+            track_io.save_track(out, faces, V_all, np.asarray(done_frames, np.int32))
+        track_io.save_diagnostics(diag_path, diags, meta=dict(meta, complete=complete))
+
+    def ck_state_vertices():
+        st = track_io.read_checkpoint(ck_dir, h)
+        return st.load_vertices()
+
+    try:
+        for res in track(get_frame, frames, settings, template, resume_state, cancel, log):
+            if res.faces is not None:  # the initial mesh: its topology and rest state
+                faces, rest = res.faces, res.V.copy()
+            done_frames.append(res.frame)
+            diags.append(res.diagnostics)
+            track_io.write_checkpoint(ck_dir, res.frame, res.V,
+                                      res.V if prev_V is None else prev_V,
+                                      np.zeros_like(res.V), faces, h,
+                                      frames_done=done_frames, rest=rest)
+            prev_V = res.V
+            track_io.save_diagnostics(diag_path, diags, meta=dict(meta, complete=False))
+            if progress is not None:
+                progress(len(done_frames), total, res)
+    except TrackError as e:
+        error = e
+        e.done = list(done_frames)
+    complete = error is None and done_frames == frames
+    finish(complete)
+    if error is not None:
+        raise error
+    return {"track": out, "diagnostics": diag_path, "frames": done_frames,
+            "resumed_from": resumed_from, "complete": complete, "checkpoint": ck_dir}
