@@ -153,8 +153,9 @@ class _Surface:
         self.tree = cKDTree(V[F].mean(1))
         self.k = min(int(k), len(F))
 
-    def project(self, P):
-        _, idx = self.tree.query(P, k=self.k)
+    def project(self, P, k: int | None = None):
+        k = self.k if k is None else min(int(k), len(self.F))
+        _, idx = self.tree.query(P, k=k)
         idx = idx.reshape(len(P), -1)
         tri = self.F[idx]                                      # (n, k, 3)
         rp = np.repeat(P, idx.shape[1], axis=0)
@@ -469,19 +470,21 @@ def isotropic_remesh(V, F, target_vertices: int | None = None, edge_length: floa
     total = int(iterations)
     it = 0
     while it < total:
+        L_used = L
         V, F = _split_long(V, F, 4.0 / 3.0 * L)
         V, F = _collapse_short(V, F, 0.8 * L, 4.0 / 3.0 * L)
         F = _flip_valence(V, F)
         V = _relax(V, F)
-        if surface is not None:
-            V = surface.project(V)
         it += 1
+        if surface is not None:
+            # 8 candidate triangles per vertex while iterating, 16 for the final positions.
+            V = surface.project(V, k=8 if it < total else None)
         if target_vertices is not None:
             ratio = len(V) / int(target_vertices)
             L *= np.sqrt(ratio)
             if it == total and abs(ratio - 1) > 0.05 and total < int(iterations) + 3:
                 total += 1
-    stats = {"edge_length": L, "cv_before": cv0, "cv_after": edge_length_cv(V, F),
+    stats = {"edge_length": L_used, "cv_before": cv0, "cv_after": edge_length_cv(V, F),
              "vertices": len(V), "iterations": it}
     out = (V, F.astype(np.int32))
     return (*out, stats) if return_stats else out
