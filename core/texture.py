@@ -64,9 +64,18 @@ Choices the paper leaves open (it textures by per-vertex colour), decided here
   still gets a colour.
 * **Sampling**: bilinear (``cv2.remap``) at the projected point, distortion included
   (:meth:`Camera.project`). Images may be uniformly scaled copies of the camera's resolution.
-* **Unseen texels** (inside a chart, no camera sees them) take the colour of the nearest seen
-  texel *in 3D* (a k-d tree over the seen texels' surface points), which keeps colour on the
-  same part of the body (nearest in the texture could be another chart).
+* **Unseen texels** (inside a chart, no camera sees them: soles, armpits, the gap between the
+  legs) are inpainted over the *surface*, not in the texture (the nearest texel in the texture
+  can belong to another chart, i.e. another part of the body): the seen texels give their
+  triangles' vertices colours, uncoloured vertices take, ring by ring, the mean of their
+  coloured neighbours (the colour of the nearest seen surface along the mesh), and unseen
+  texels interpolate their triangle's vertex colours. Vertex colours are only as fine as the
+  mesh, so within ``inpaint_radius`` texels of the seen region an unseen texel blends (weight
+  ``1 - d / inpaint_radius``) towards the nearest seen texel in the texture, provided that
+  texel is also near in 3D (at most 3 times the texture distance, in world units: the same
+  surface patch, not a neighbouring chart). (A k-d tree query of the nearest seen
+  texel in 3D was tried first: it costs ~30 microseconds per texel when the seen surface is
+  far, tens of seconds for a 1024^2 texture, and it jumps across thin gaps.)
 * **Gutter**: texels outside every triangle take the colour of the nearest chart texel in the
   texture (Euclidean distance transform), so bilinear filtering and mip-mapping do not pull in
   a background colour. By default every such texel is filled; ``gutter=k`` fills only the
@@ -80,7 +89,6 @@ import numpy as np
 from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from .capture import Camera
 from .mesh import _as_F, _as_V, edge_faces, vertex_normals
@@ -533,10 +541,44 @@ def _discontinuities(D: np.ndarray, jump: float) -> np.ndarray:
     return np.isfinite(D) & ((hi - lo) > jump)
 
 
+def _propagate_vertex_colours(n, F, corner_vertices, bary, colours):
+    """Per-vertex colours from seen texels, spread over the mesh to the vertices none touches.
+
+    Each seen texel adds its colour to its triangle's three vertices with its barycentric
+    weights. Then, ring by ring, every uncoloured vertex next to a coloured one takes the mean
+    of its coloured neighbours (a breadth-first fill over the mesh's edges: the colour of the
+    nearest seen part of the surface, measured along the surface). Components of the mesh with
+    no seen texel at all get the mean seen colour.
+    """
+    acc = np.zeros((n, 3))
+    wsum = np.zeros(n)
+    for j in range(3):
+        np.add.at(wsum, corner_vertices[:, j], bary[:, j])
+        np.add.at(acc, corner_vertices[:, j], bary[:, j, None] * colours)
+    known = wsum > 1e-9
+    vcol = np.zeros((n, 3))
+    vcol[known] = acc[known] / wsum[known, None]
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    A = coo_matrix((np.ones(2 * len(E)), (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])),
+                   shape=(n, n)).tocsr()
+    A.data[:] = 1.0                                       # duplicate edges count once
+    while not known.all():
+        k = known.astype(np.float64)
+        cnt = A @ k
+        front = ~known & (cnt > 0)
+        if not front.any():
+            break
+        vcol[front] = (A @ (vcol * k[:, None]))[front] / cnt[front, None]
+        known |= front
+    vcol[~known] = colours.mean(axis=0)
+    return vcol
+
+
 def bake_texture(V, F, uv, cameras: Sequence[Camera], images, size: int = 1024, masks=None,
                  power: float = 8.0, feather: float = 3.0, depth_jump: float = 4.0,
-                 tolerance: float = 1.0, min_cos: float = 0.05, depth_scale: float = 1.0,
-                 gutter: int | None = None, background=(0, 0, 0), cull_backfaces: bool = False):
+                 tolerance: float = 1.0, min_cos: float = 0.05, depth_scale: float | None = None,
+                 gutter: int | None = None, background=(0, 0, 0), cull_backfaces: bool = False,
+                 inpaint_radius: float = 8.0):
     """Bake a texture for the atlas ``uv`` from calibrated images of the mesh.
 
     Each texel inside a triangle takes the colour of its 3D point seen by the cameras, blended
@@ -572,14 +614,20 @@ def bake_texture(V, F, uv, cameras: Sequence[Camera], images, size: int = 1024, 
         Depth-test tolerance in mean edge lengths (see :func:`core.visibility.visible_vertices`).
     min_cos : float
         A camera must see the surface at a cosine >= ``min_cos`` (0: anything front-facing).
-    depth_scale : float
-        Scale of the depth maps rendered for the visibility test (< 1 is faster, coarser).
+    depth_scale : float, optional
+        Scale of the depth maps rendered for the visibility test (< 1 is faster, coarser). By
+        default each camera's map is at most 640 pixels on its long side (full resolution for
+        smaller cameras): the depth test has a tolerance of a depth-map pixel's depth span and
+        the feathering hides the coarser occlusion boundaries.
     gutter : int or None
         Texels beyond the charts to fill from the nearest chart texel; None fills all of them.
     background : 3 numbers
         Colour (0..255) of texels beyond the gutter.
     cull_backfaces : bool
         Passed to :func:`core.visibility.render` (closed outward meshes only; faster).
+    inpaint_radius : float
+        Unseen texels within this many texels of a seen one blend towards it (see the module
+        docstring); 0 uses the surface (vertex) fill alone.
 
     Returns
     -------
@@ -587,7 +635,7 @@ def bake_texture(V, F, uv, cameras: Sequence[Camera], images, size: int = 1024, 
         Row 0 at the top (see the module's UV convention).
     coverage : (size, size) uint8
         :data:`SEEN` (2) where a camera saw the texel, :data:`UNSEEN` (1) inside a chart but
-        seen by no camera (filled from the nearest seen texel in 3D), :data:`OUTSIDE` (0) in
+        seen by no camera (inpainted over the surface), :data:`OUTSIDE` (0) in
         the gutter and beyond.
 
     Raises
@@ -621,48 +669,51 @@ def bake_texture(V, F, uv, cameras: Sequence[Camera], images, size: int = 1024, 
     E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     mean_edge = float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean())
 
+    import cv2
+
     F32 = F.astype(np.int32)
     per_cam = []
     qmax = np.zeros(N, dtype=np.float32)
     for ci, cam in enumerate(cameras):
-        D, _ = render(V, F32, cam, depth_scale, cull_backfaces)
+        # facing test first: only texels facing the camera are projected
+        to_c = cam.center - X
+        cos_all = np.einsum("ij,ij->i", nrm, to_c) / np.linalg.norm(to_c, axis=1)
+        cand = np.flatnonzero(cos_all >= min_cos)
+        ds = depth_scale if depth_scale is not None else min(1.0, 640.0 / max(cam.width, cam.height))
+        D, _ = render(V, F32, cam, ds, cull_backfaces)
         h, w = D.shape
-        z = cam.depth(X)
-        pix = cam.project(X)
+        Xc = X[cand]
+        z = cam.depth(Xc)
+        pix = cam.project(Xc)
         dp = pixel_coordinates(pix, cam, D.shape)
         with np.errstate(invalid="ignore"):
             px, py = np.rint(dp[:, 0]), np.rint(dp[:, 1])
             ok = (z > 0) & (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
-        idx = np.flatnonzero(ok)
-        pxi, pyi = px[idx].astype(np.int64), py[idx].astype(np.int64)
+        loc = np.flatnonzero(ok)
+        pxi, pyi = px[loc].astype(np.int64), py[loc].astype(np.int64)
+        z, pix = z[loc], pix[loc]
         s_d = w / cam.width
-        tol = tolerance * mean_edge + z[idx] / (min(cam.fx, cam.fy) * s_d)
-        vis = z[idx] <= D[pyi, pxi] + tol
-        to_c = cam.center - X[idx]
-        dist = np.linalg.norm(to_c, axis=1)
-        cosv = np.einsum("ij,ij->i", nrm[idx], to_c) / dist
-        vis &= cosv >= min_cos
+        tol = tolerance * mean_edge + z / (min(cam.fx, cam.fy) * s_d)
+        vis = z <= D[pyi, pxi] + tol
         img = images[ci]
         ih, iw = img.shape[:2]
         s_i = iw / cam.width
-        ip = pixel_coordinates(pix[idx], cam, img.shape)
+        ip = pixel_coordinates(pix, cam, img.shape)
         vis &= (ip[:, 0] >= -0.5) & (ip[:, 0] <= iw - 0.5) & (ip[:, 1] >= -0.5) & (ip[:, 1] <= ih - 0.5)
         if masks is not None:
             mk = masks[ci]
-            mp = pixel_coordinates(pix[idx], cam, mk.shape)
+            mp = pixel_coordinates(pix, cam, mk.shape)
             mx = np.clip(np.rint(mp[:, 0]), 0, mk.shape[1] - 1).astype(np.int64)
             my = np.clip(np.rint(mp[:, 1]), 0, mk.shape[0] - 1).astype(np.int64)
             vis &= mk[my, mx] != 0
         sel = np.flatnonzero(vis)
-        q = (cosv[sel] * (min(cam.fx, cam.fy) * s_i / z[idx][sel])).astype(np.float32)
+        tsel = cand[loc[sel]]                    # distinct texels within one camera
+        q = (cos_all[tsel] * (min(cam.fx, cam.fy) * s_i / z[sel])).astype(np.float32)
         fw = np.ones(sel.size, np.float32)
         if feather > 0:
-            import cv2
-
             edge = _discontinuities(D, depth_jump * mean_edge)
             dt = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 3) / s_d
             fw = np.clip(dt[pyi[sel], pxi[sel]] / feather, 1e-3, 1.0).astype(np.float32)
-        tsel = idx[sel]                          # distinct texels within one camera
         qmax[tsel] = np.maximum(qmax[tsel], q)
         per_cam.append((tsel, q, fw, ip[sel].astype(np.float32)))
 
@@ -682,9 +733,26 @@ def bake_texture(V, F, uv, cameras: Sequence[Camera], images, size: int = 1024, 
     colour = np.zeros((N, 3))
     colour[seen] = num[seen] / den[seen, None]
     if not seen.all():
-        tree = cKDTree(X[seen])
-        _, nearest = tree.query(X[~seen])
-        colour[~seen] = colour[seen][nearest]
+        vcol = _propagate_vertex_colours(len(V), F, F[face[seen]], bary[seen], colour[seen])
+        us = np.flatnonzero(~seen)
+        colour[us] = np.einsum("ki,kij->kj", bary[us], vcol[F[face[us]]])
+        # near the seen region, blend towards the nearest seen texel of the same surface patch
+        # (vertex colours are only as fine as the mesh)
+        seen_img = np.zeros(size * size, dtype=bool)
+        seen_img[texel[seen]] = True
+        d_uv, (iy, ix) = ndimage.distance_transform_edt(~seen_img.reshape(size, size),
+                                                         return_indices=True)
+        tf = texel[us]
+        r, c = np.divmod(tf, size)
+        pos = np.searchsorted(texel, iy[r, c].astype(np.int64) * size + ix[r, c])
+        duv = d_uv[r, c]
+        a3 = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum()
+        auv = np.abs(uv_face_areas(uv)).sum() * size * size
+        world_per_texel = np.sqrt(a3 / max(auv, 1e-300))
+        same_patch = np.linalg.norm(X[us] - X[pos], axis=1) <= 3.0 * duv * world_per_texel
+        a = np.where(same_patch, np.clip(1.0 - duv / inpaint_radius, 0.0, 1.0), 0.0) \
+            if inpaint_radius > 0 else np.zeros(us.size)
+        colour[us] = a[:, None] * colour[pos] + (1.0 - a[:, None]) * colour[us]
 
     tex = np.zeros((size * size, 3))
     cov = np.zeros(size * size, dtype=np.uint8)

@@ -215,8 +215,9 @@ def test_bake_respects_occlusion():
     assert np.abs(bad - want).mean() > 2 * np.abs(got - want).mean()
 
 
-def test_bake_unseen_texels_and_gutter():
-    V, F = icosphere(3)
+@pytest.mark.parametrize("subdivisions", [3, 4])
+def test_bake_unseen_texels_and_gutter(subdivisions):
+    V, F = icosphere(subdivisions)
     uv, charts = T.uv_atlas(V, F, size=256)
     # two cameras on the +x side only: the -x hemisphere is unseen
     cams = []
@@ -226,8 +227,22 @@ def test_bake_unseen_texels_and_gutter():
     images = [_ray_cast(c, [((0, 0, 0), 1.0, colour_of)]) for c in cams]
     tex, cov = T.bake_texture(V, F, uv, cams, images, size=256, gutter=2, background=(255, 0, 255))
     assert (cov == T.UNSEEN).sum() > 0.3 * (cov > 0).sum()
-    seen_cols = {tuple(c) for c in tex[cov == T.SEEN]}
-    assert all(tuple(c) in seen_cols for c in tex[cov == T.UNSEEN][::50])
+    # unseen texels are inpainted over the surface: next to the seen part they continue its
+    # colours, and nowhere do they drop to the background
+    from scipy.spatial import cKDTree
+
+    t, f, b = T.rasterize_uv(uv, 256)
+    t, first = np.unique(t, return_index=True)
+    X = np.einsum("ki,kij->kj", b[first], V[F[f[first]]])
+    state = cov.ravel()[t]
+    col = tex.reshape(-1, 3)[t].astype(float)
+    d, j = cKDTree(X[state == T.SEEN]).query(X[state == T.UNSEEN])
+    near = d < 0.05
+    assert near.sum() > 50
+    diff = np.abs(col[state == T.UNSEEN][near] - col[state == T.SEEN][j[near]]).mean()
+    assert diff < 12, diff
+    lo, hi = col[state == T.SEEN].min(0), col[state == T.SEEN].max(0)
+    assert (col[state == T.UNSEEN] >= lo).all() and (col[state == T.UNSEEN] <= hi).all()
     # gutter: within 2 texels of a chart filled, beyond it the background colour
     from scipy import ndimage
 
