@@ -6,10 +6,11 @@ registration order: properties before the operators and panels that use them;
 unregistration runs in reverse).
 """
 from . import cli, panels, properties
-from .operators import about, export_cameras, import_capture, look_through, track_result
+from .operators import (about, export_cameras, import_capture, initial_mesh, look_through,
+                        silhouettes, track, track_result)
 
 _MODULES = (properties, about, import_capture, export_cameras, look_through, track_result,
-            panels, cli)
+            silhouettes, initial_mesh, track, panels, cli)
 
 
 def register():
