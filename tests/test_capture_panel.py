@@ -526,3 +526,28 @@ def test_modal_operator_invoke_timer_esc(built_blend, monkeypatch):
     assert any(t and t.startswith("Tracking: 1/3 frames") and "s/frame" in t for t in ctx.status)
     assert ctx.status[-1] is None and track_op.running_job() is None
     assert reports[-1][0] == {'WARNING'} and "cancelled: kept 1 frame(s): 1-1" in reports[-1][1]
+
+
+def test_tracking_error_is_reported_and_frames_done_are_kept(built_blend):
+    """A frame that cannot be observed stops the run with a message naming it; the frames
+    finished before it stay written (and the operator's result keeps them for undo)."""
+    from elastic_mesh_capture.addon.operators import track as track_op
+    from elastic_mesh_capture.core.observations import ObservationError
+
+    panels, sk, stages = _mods()
+    scene = _open(built_blend)
+    obj = _result(scene)
+    job = track_op.prepare(bpy.context)                 # scene range 0-3
+    real = job.loader.frame
+
+    def frame(n):
+        if n == 2:
+            raise ObservationError(f"frame {n}: no camera has both an image and a non-empty silhouette")
+        return real(n)
+
+    job.loader = type("L", (), {"frame": staticmethod(frame)})()
+    p = job.run()
+    assert p.done == [1] and "frame 2: no camera" in p.error
+    assert sk.tracked_frames(obj) == [0, 1]
+    kind, msg, ret = track_op.summary(job)
+    assert kind == {'ERROR'} and ret == {'FINISHED'} and "kept 1 frame(s): 1-1" in msg
