@@ -33,6 +33,14 @@ longest edge at the start, or a vertex farther than ``divergence_travel`` (0.5) 
 bounding-box diagonal from where it started raise :class:`DivergenceError` naming the iteration
 and the reason.
 
+Fold guard: F_i is the paper's protection against local self-intersection, but with the forces
+normalised and weighted as in Sec. 3 a strong, noisy F_e (its tangential part especially) can
+still flip a triangle within one step. After every step, faces whose normal turned by more
+than ``fold_angle`` (default 90 degrees) against the previous iteration have the step of
+their vertices undone (and those vertices' velocities zeroed), repeated until no face flips
+(at most ``fold_passes`` times). This is a constraint on the integrator, not a seventh force:
+it only ever withholds motion. ``fold_angle = 180`` turns it off.
+
 Refresh: visibility C_v, contour generators and V_empty are recomputed every ``refresh_every``
 (5) iterations (rendering the mesh is the most expensive step), vertex normals at every
 iteration.
@@ -85,6 +93,8 @@ class IntegratorSettings:
     divergence_travel: float = 0.5
     percentile: float = 95.0
     tol_percentile: float = 99.0
+    fold_angle: float = 90.0
+    fold_passes: int = 4
 
 
 @dataclass
@@ -132,6 +142,8 @@ class ForceModel:
         Pixels, for :func:`core.visibility.contour_generators`.
     repulse_rings : int
         Neighbourhood skipped by F_r.
+    photometric_smoothing : int
+        Passes of 1-ring averaging applied to F_e (see :meth:`_smooth`); 0 turns it off.
     scale_free_springs : bool
         Scale the natural lengths to the mesh's current size at every evaluation
         (:func:`core.forces.smoothness.scale_free_rest`; used for frame 0).
@@ -142,7 +154,7 @@ class ForceModel:
                  previous=None, drift_form: str = "end", inertia_form: str = "end",
                  photometric: dict | None = None, visibility: dict | None = None,
                  contour_radius: float = 1.0, repulse_rings: int = 3,
-                 scale_free_springs: bool = False):
+                 scale_free_springs: bool = False, photometric_smoothing: int = 2):
         self.F = np.asarray(F, np.int32)
         rest_V = np.asarray(rest_V, np.float64)
         self.n = len(rest_V)
@@ -160,6 +172,8 @@ class ForceModel:
         self.drift_form = drift_form
         self.inertia_form = inertia_form
         self.photometric_kw = dict(photometric or {})
+        self.photometric_smoothing = int(photometric_smoothing)
+        self._ring_mean = None
         self.visibility_kw = dict(visibility or {})
         self.contour_radius = float(contour_radius)
         self.repulse_rings = int(repulse_rings)
@@ -173,6 +187,27 @@ class ForceModel:
             raise ValueError("inertia weight is non-zero but q^t / q^{t-1} were not given")
         if len(frame.views) == 0 and (w["photometric"] or w["silhouette"]):
             raise ValueError(f"frame {frame.number}: no camera views to deform against")
+
+    def _smooth(self, f, passes):
+        """Average a per-vertex field over each vertex's closed 1-ring, ``passes`` times.
+
+        F_e is estimated per vertex from a patch one edge wide, and its tangential part is
+        noisy from vertex to vertex; left as is it crumples the mesh locally (neighbouring
+        rings interpenetrate). Averaging over the 1-ring widens the force's support to about
+        the size of the patches of neighbouring vertices, which is the scale the texture can
+        resolve anyway. Measured in BENCHMARKS.md (``photometric_smoothing``).
+        """
+        if self._ring_mean is None:
+            import scipy.sparse as sp
+
+            from .mesh import vertex_adjacency
+
+            A = vertex_adjacency(self.F, self.n).astype(np.float64) + sp.identity(self.n, format="csr")
+            deg = np.asarray(A.sum(axis=1)).ravel()
+            self._ring_mean = sp.diags(1.0 / deg) @ A
+        for _ in range(passes):
+            f = self._ring_mean @ f
+        return f
 
     def _time(self, name, t0):
         self.timings.setdefault(name, []).append(time.perf_counter() - t0)
@@ -205,6 +240,8 @@ class ForceModel:
             out["photometric"], extra["E_e"] = _pe.photometric_force(
                 V, normals, self.frame.views, state.visible, self.edge_length,
                 reference=self.reference, **self.photometric_kw)
+            if self.photometric_smoothing > 0:
+                out["photometric"] = self._smooth(out["photometric"], self.photometric_smoothing)
             self._time("photometric", t0)
         if w["silhouette"]:
             t0 = time.perf_counter()
@@ -249,6 +286,25 @@ class DeformResult:
     state: MeshState | None = None
     seconds: float = 0.0
     timings: dict = field(default_factory=dict)           # name -> total seconds
+
+
+def _undo_folds(V, Vn, u, F, cos_max, passes):
+    """Undo the step of the vertices of faces whose normal turned by more than the fold angle."""
+    def normals(X):
+        n = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+    n0 = normals(V)
+    for _ in range(max(1, int(passes))):
+        bad = np.einsum("ij,ij->i", normals(Vn), n0) < cos_max
+        if not bad.any():
+            break
+        idx = np.unique(F[bad])
+        Vn = Vn.copy()
+        Vn[idx] = V[idx]
+        u = u.copy()
+        u[idx] = 0.0
+    return Vn, u
 
 
 def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
@@ -306,6 +362,8 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
         over = mag > cap
         u[over] *= (cap / mag[over])[:, None]
         Vn = V + u
+        if s.fold_angle < 180.0:
+            Vn, u = _undo_folds(V, Vn, u, model.F, np.cos(np.radians(s.fold_angle)), s.fold_passes)
         # divergence checks
         if not np.all(np.isfinite(Vn)):
             raise DivergenceError(it, "non-finite vertex positions", V)

@@ -93,6 +93,7 @@ class TrackerSettings:
     texture_threshold: float = 0.02      # T of Eq. (13)
     propagation_radius: float = 3.0      # Eq. (14) neighbourhood, mean edge lengths
     iou_supersample: int = 2             # pixel coverage of the diagnostic IoU
+    photometric_smoothing: int = 2       # 1-ring averaging passes on F_e (core.deform.ForceModel)
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -252,6 +253,10 @@ def track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0
     t0 = time.perf_counter()
     F = state.F
     w = settings.weights
+    if w.epsilon and np.array_equal(state.V, state.V_prev):
+        # The first tracked frame has no q^{t-1}: Eq. (10) would predict no motion and F_n
+        # would hold every vertex back, so inertia is off until a velocity is known.
+        w = dataclasses.replace(w, epsilon=0.0)
     stages = {}
     V_t = state.V
     edges = mesh_edges(F)
@@ -301,7 +306,8 @@ def track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0
     model = ForceModel(F, V_t, frame, w, springs=springs, reference=reference, flow=flow,
                        current=V_t, previous=state.V_prev, drift_form=settings.drift_form,
                        inertia_form=settings.inertia_form,
-                       visibility={"scale": settings.visibility_scale})
+                       visibility={"scale": settings.visibility_scale},
+                       photometric_smoothing=settings.photometric_smoothing)
     callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
     res = deform(V_t, model, settings.integrator, force_hook=leader, callback=callback)
     stages.update({k: float(v) for k, v in res.timings.items()})

@@ -24,11 +24,16 @@ Choices (the paper leaves them open):
   textured sphere they raise E_e at the true surface from ~0.01 to ~3.7), and every sample of the patch, at every
   offset of the finite difference, falls inside its image. A vertex with fewer than two
   textures in all has E_e = 0 and no force.
-* **grad E_e** by central finite differences **along the normal**: E_e is evaluated with the
-  patch moved to ``q +- delta n`` (default ``delta = 0.25`` mean edge lengths), and
-  ``F_e = -(E(+) - E(-)) / (2 delta) n``. Only the normal component is estimated: motion along
-  the surface is not observable from a patch that moves with the vertex, and the tangential
-  placement is left to the other forces. Visibility is not recomputed for the offsets.
+* **grad E_e** by central finite differences (``delta = 0.25`` mean edge lengths). Along the
+  **normal** always: E_e is evaluated with the patch moved to ``q +- delta n``. Along the two
+  **tangents** too when the textures of ``t`` are given (``reference``, i.e. while tracking,
+  ``tangential=True``): the patch of ``t+1`` then moves over the surface while the textures of
+  ``t`` stay where they were sampled, so E_e changes when the vertex slides, and its tangential
+  gradient is what stops textures from sliding (the paper's alpha = 0 ablation). Without a
+  reference (frame 0, the intra-frame deformation of [1]) all cameras see the same surface
+  point wherever the vertex slides, the tangential gradient carries no information, and only
+  the normal is used (as in [1]'s search along the normal). Visibility is not recomputed for
+  the offsets.
 * **Cost**: E_e is accumulated camera by camera from running sums (``N``, ``sum p``,
   ``sum |p|^2``; ``E = mean |p|^2 - |mean p|^2``), so memory is O(n) and one call costs three
   patch samplings per visible (vertex, camera) pair.
@@ -140,8 +145,9 @@ def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
         Patch sample spacing, world units.
     size : int
         Patch is ``size x size`` samples.
-    normal_offsets : sequence of float
-        World-unit offsets along the normal at which to sample the whole patch.
+    normal_offsets : sequence of float, or (m, 3) array
+        World-unit offsets at which to sample the whole patch: along the normal (floats), or
+        as ``(along n, along t1, along t2)`` rows (t1, t2 from :func:`tangent_frames`).
     normalize : {"zncc", "none"}
 
     Returns
@@ -158,13 +164,16 @@ def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
     n = np.asarray(normals, np.float64)[idx]
     t1, t2 = tangent_frames(n)
     g = (patch_offsets(size) * float(spacing)).astype(np.float32)      # (s, 2)
-    h = np.asarray(normal_offsets, np.float32)                        # (m,)
+    h = np.asarray(normal_offsets, np.float32)
+    if h.ndim == 1:
+        h = np.stack([h, np.zeros_like(h), np.zeros_like(h)], axis=1)   # (m, 3)
     k, m, s = len(idx), len(h), len(g)
     # compose the samples in camera coordinates (float32): X = Q + h N + a T1 + b T2
     R = cam.R
     Qc = (q @ R.T + cam.t).astype(np.float32)
     Nc, T1c, T2c = ((x @ R.T).astype(np.float32) for x in (n, t1, t2))
-    base = Qc[:, None, :] + h[None, :, None] * Nc[:, None, :]         # (k, m, 3)
+    base = (Qc[:, None, :] + h[None, :, 0, None] * Nc[:, None, :]
+            + h[None, :, 1, None] * T1c[:, None, :] + h[None, :, 2, None] * T2c[:, None, :])  # (k, m, 3)
     tang = g[None, :, 0, None] * T1c[:, None, :] + g[None, :, 1, None] * T2c[:, None, :]  # (k, s, 3)
     Xc = base[:, :, None, :] + tang[:, None, :, :]                    # (k, m, s, 3)
     Xc = Xc.reshape(-1, 3)
@@ -241,8 +250,9 @@ def photometric_energy(V, normals, views: Sequence[View], visible, edge_length: 
 
 def photometric_force(V, normals, views: Sequence[View], visible, edge_length: float,
                       reference: TextureStats | None = None, size: int = 3, spacing: float = 0.5,
-                      delta: float = 0.25, normalize: str = "zncc", min_cos: float | None = 0.3):
-    """Eq. (2): ``F_e = -grad E_e``, by central differences along the normal.
+                      delta: float = 0.25, normalize: str = "zncc", min_cos: float | None = 0.3,
+                      tangential: bool = True):
+    """Eq. (2): ``F_e = -grad E_e``, by central differences (see the module docstring).
 
     Parameters
     ----------
@@ -265,19 +275,34 @@ def photometric_force(V, normals, views: Sequence[View], visible, edge_length: f
     normalize : {"zncc", "none"}
     min_cos : float or None
         Grazing-view threshold (see the module docstring); None keeps every visible camera.
+    tangential : bool
+        Also differentiate along the tangent plane when ``reference`` is given.
 
     Returns
     -------
     F : (n, 3) float64
-        ``-dE/dn * n``, in energy per world unit.
+        ``-grad E_e`` (normal component only without a reference), energy per world unit.
     E : (n,) float64
         E_e at the current positions.
     """
     h = float(delta) * float(edge_length)
     if not h > 0:
         raise ForceInputError(f"finite-difference step must be > 0 (edge_length {edge_length}, delta {delta})")
-    stm, st0, stp = _accumulate(V, normals, views, visible, spacing * edge_length, size,
-                                (-h, 0.0, h), normalize, min_cos)
-    Em, E0, Ep = stm.energy(reference), st0.energy(reference), stp.energy(reference)
-    dE = (Ep - Em) / (2.0 * h)
-    return -dE[:, None] * np.asarray(normals, np.float64), E0
+    normals = np.asarray(normals, np.float64)
+    axes = [normals]
+    if tangential and reference is not None:
+        axes += list(tangent_frames(normals))
+    offsets = [(0.0, 0.0, 0.0)]
+    for a in range(len(axes)):
+        for sign in (-h, h):
+            o = [0.0, 0.0, 0.0]
+            o[a] = sign
+            offsets.append(tuple(o))
+    stats = _accumulate(V, normals, views, visible, spacing * edge_length, size,
+                        np.array(offsets), normalize, min_cos)
+    E = [st.energy(reference) for st in stats]
+    F = np.zeros_like(normals)
+    for a, axis in enumerate(axes):
+        dE = (E[2 + 2 * a] - E[1 + 2 * a]) / (2.0 * h)
+        F -= dE[:, None] * axis
+    return F, E[0]
