@@ -1,0 +1,99 @@
+"""The tracking loop (core/tracker.py) on a tiny synthetic capture: a textured sphere that
+drifts. Checks what the loop promises: constant topology, output files, resume, divergence."""
+import threading
+
+import numpy as np
+import pytest
+
+from _tiny_capture import RADIUS, sphere_center, write_tiny_capture
+from elastic_mesh_capture.core import track_io, tracker
+from elastic_mesh_capture.core.capture_file import load_capture
+from elastic_mesh_capture.core.deform import IntegratorSettings
+from elastic_mesh_capture.core.observations import FrameLoader
+
+SETTINGS = dict(vertices=400, hull_resolution=40, flow_hull_resolution=32,
+                integrator=IntegratorSettings(max_iterations=25),
+                initial_integrator=IntegratorSettings(max_iterations=25))
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    write_tiny_capture(root, frames=(0, 1, 2))
+    return load_capture(root)
+
+
+def _settings(**kw):
+    return tracker.TrackerSettings(**{**SETTINGS, **kw})
+
+
+def test_track_follows_the_sphere_with_constant_topology(capture):
+    loader = FrameLoader(capture)
+    results = list(tracker.track(loader.frame, [0, 1, 2], _settings()))
+    assert [r.frame for r in results] == [0, 1, 2]
+    F = results[0].faces
+    assert F is not None and F.dtype == np.int32 and all(r.faces is None for r in results[1:])
+    for r in results:
+        c = sphere_center(r.frame)
+        radius = np.linalg.norm(r.V - c, axis=1)
+        # the mesh sits on the moving sphere (a visual hull of 6 views is a few % too big)
+        assert abs(np.median(radius) / RADIUS - 1) < 0.06, r.frame
+        assert r.diagnostics["self_intersections"] == 0
+        assert min(r.diagnostics["silhouette_iou"].values()) > 0.9
+    # the mesh moved with the sphere, not merely re-fitted in place
+    shift = (results[2].V - results[0].V).mean(axis=0)
+    np.testing.assert_allclose(shift, sphere_center(2) - sphere_center(0), atol=0.03)
+    for key in ("iterations", "force_means", "rigid_clusters", "textured_vertices",
+                "repulsion_pairs", "stage_seconds", "seconds"):
+        assert key in results[1].diagnostics
+
+
+def test_run_writes_track_diagnostics_and_resumes(capture, tmp_path):
+    loader = FrameLoader(capture)
+    out = tmp_path / "track.npz"
+    cancel = threading.Event()
+
+    def stop_after_first(done, total, res):
+        if res.frame == 1:
+            cancel.set()
+
+    info = tracker.run(loader.frame, [0, 1, 2], out, _settings(), cancel=cancel,
+                       progress=stop_after_first)
+    assert not info["complete"] and info["frames"] == [0, 1]
+    partial = track_io.load_track(out)
+    assert list(partial.frames) == [0, 1]
+    assert track_io.checkpoint_dir(out).exists()
+    logs = []
+    info = tracker.run(loader.frame, [0, 1, 2], out, _settings(), log=logs.append)
+    assert info["complete"] and info["resumed_from"] == 1 and info["frames"] == [0, 1, 2]
+    assert any("resuming after frame 1" in m for m in logs)
+    tr = track_io.load_track(out)
+    assert list(tr.frames) == [0, 1, 2] and tr.vertices.shape[1] == partial.vertices.shape[1]
+    np.testing.assert_array_equal(tr.vertices[:2], partial.vertices)
+    diag = track_io.load_diagnostics(track_io.diagnostics_path(out))
+    assert [d["frame"] for d in diag["frames"]] == [0, 1, 2] and diag["meta"]["complete"]
+    # other parameters refuse to resume into the same checkpoint
+    with pytest.raises(track_io.CheckpointMismatch):
+        tracker.run(loader.frame, [0, 1, 2], out, _settings(vertices=300))
+
+
+def test_divergence_stops_with_an_error_and_keeps_the_frames_done(capture, tmp_path):
+    loader = FrameLoader(capture)
+    out = tmp_path / "track.npz"
+    # an absurd step makes the deformation of frame 1 explode
+    bad = _settings(integrator=IntegratorSettings(max_iterations=25, step=200.0, max_step=200.0,
+                                                  fold_angle=180.0, divergence_stretch=1.5))
+    with pytest.raises(tracker.TrackError, match="frame 1") as err:
+        tracker.run(loader.frame, [0, 1, 2], out, bad)
+    assert err.value.done == [0]
+    assert list(track_io.load_track(out).frames) == [0]
+
+
+def test_a_camera_missing_a_frame_is_skipped_with_a_warning(tmp_path):
+    write_tiny_capture(tmp_path, frames=(0, 1))
+    (tmp_path / "images" / "cam1" / "0001.png").unlink()
+    warnings = []
+    loader = FrameLoader(load_capture(tmp_path), warn=warnings.append)
+    frame = loader.frame(1)
+    assert "cam1" not in [c.name for c in frame.cameras] and len(frame.views) == 5
+    assert any("cam1" in w and "frame 1" in w for w in warnings)
