@@ -152,7 +152,7 @@ def test_diagnostics_round_trip(scene_track):
 
 
 def test_track_file_round_trip(tmp_path):
-    track_io = pytest.importorskip("elastic_mesh_capture.core.track_io")
+    from elastic_mesh_capture.core import track_io
     t = deforming_sphere(range(0, 4))
     track_io.save_track(tmp_path / "track.npz", t.faces, t.vertices, t.frames)
     loaded = track_io.load_track(tmp_path / "track.npz")

@@ -30,7 +30,7 @@ def test_load_track_is_undoable_others_write_files():
 
 
 def test_load_track_operator(tmp_path):
-    track_io = pytest.importorskip("elastic_mesh_capture.core.track_io")
+    from elastic_mesh_capture.core import track_io
     t = deforming_sphere(range(0, 6))
     path = tmp_path / "track.npz"
     track_io.save_track(path, t.faces, t.vertices, t.frames)
