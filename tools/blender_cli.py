@@ -1,4 +1,4 @@
-"""Run the extension's headless verbs through the bpy module (``./emc import ...``).
+"""Run the extension's headless verbs through the bpy module (``./emc scene VERB ...``).
 
 ``blender -b --command elastic_mesh_capture ...`` needs a Blender binary; the pip ``bpy``
 module has none and cannot dispatch ``--command`` itself. This loads the repository as the
@@ -15,8 +15,12 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
-def main(argv) -> int:
-    """Register the extension in this bpy session and run ``addon.cli.main(argv)``."""
+def main(argv, prog: str = "./emc scene") -> int:
+    """Register the extension in this bpy session and run ``addon.cli.main(argv)``.
+
+    ``argv`` starts with the verb (``import``, ``track``, ``export``); ``prog`` names the
+    command in messages. Returns the verb's exit code.
+    """
     import bpy  # noqa: F401  (fails clearly here when the venv has no bpy)
 
     from tools.pkg import load_package
@@ -25,7 +29,7 @@ def main(argv) -> int:
     package.register()
     try:
         from elastic_mesh_capture.addon import cli
-        return cli.main(argv)
+        return cli.main(argv, prog=prog)
     finally:
         package.unregister()
 

@@ -48,17 +48,94 @@ def _build(argv):
     return build_extension.main(argv)
 
 
-def _import(argv):
-    """Import a capture into a new .blend: import --capture DIR --out scene.blend (see addon/cli.py)"""
+def _track(argv):
+    """Track a capture into track.npz, no Blender: track --capture DIR --out track.npz (python -m core track)"""
+    from tools.pkg import load_package
+
+    load_package()
+    from elastic_mesh_capture.core import cli
+
+    return cli.main(["track", *argv], prog="./emc")
+
+
+def _scene(argv):
+    """Blender verbs through the bpy module: scene import|track|export ... (addon/cli.py)"""
     from tools import blender_cli
 
-    return blender_cli.main(["import", *argv])
+    return blender_cli.main(argv, prog="./emc scene")
+
+
+def _import(argv):
+    """Import a capture into a new .blend: import --capture DIR --out scene.blend (= scene import)"""
+    from tools import blender_cli
+
+    return blender_cli.main(["import", *argv], prog="./emc import")
+
+
+SAMPLE = ROOT / "samples" / "sample"
+SAMPLE_OUT = ROOT / "out" / "sample"
+SAMPLE_VERTICES = 2500
+
+
+def sample_argv(out_dir=SAMPLE_OUT, vertices=SAMPLE_VERTICES, extra=()) -> list:
+    """The ``scene track`` arguments of the main job on the bundled sample."""
+    out_dir = Path(out_dir)
+    return ["track", "--capture", str(SAMPLE), "--out", str(out_dir / "scene.blend"),
+            "--track", str(out_dir / "track.npz"), "--gltf", str(out_dir / "sample.glb"),
+            "--abc", str(out_dir / "sample.abc"), "--vertices", str(int(vertices)),
+            "--overwrite", "--restart-if-changed", *extra]
+
+
+def _sample(argv):
+    """The main job: track the bundled sample into out/sample/ (scene.blend, sample.glb, sample.abc)"""
+    import argparse
+    import time
+
+    p = argparse.ArgumentParser(
+        prog="./emc sample",
+        description="Import samples/sample, track all its frames and write out/sample/scene.blend, "
+                    "sample.glb, sample.abc and track.npz (+ diagnostics), through the same code "
+                    "as `./emc scene track`. A rerun resumes from (or reuses) the checkpoint; a checkpoint "
+                    "of other parameters (or an older tracker) is discarded.")
+    p.add_argument("--out-dir", default=str(SAMPLE_OUT), metavar="DIR",
+                   help="output folder (default out/sample)")
+    p.add_argument("--vertices", type=int, default=SAMPLE_VERTICES, metavar="N",
+                   help=f"mesh vertex count (default {SAMPLE_VERTICES})")
+    p.add_argument("--max-iterations", type=int, metavar="N", help="iterations per frame at most")
+    p.add_argument("--frames", metavar="A-B", help="frame range (default: all the sample's)")
+    p.add_argument("--no-resume", action="store_true", help="start over, ignoring a checkpoint")
+    try:
+        a = p.parse_args(argv)
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else 2
+    extra = []
+    if a.max_iterations:
+        extra += ["--max-iterations", str(a.max_iterations)]
+    if a.frames:
+        extra += ["--frames", a.frames]
+    if a.no_resume:
+        extra.append("--no-resume")
+    out_dir = Path(a.out_dir).resolve()
+    from tools import blender_cli
+
+    t0 = time.monotonic()
+    rc = blender_cli.main(sample_argv(out_dir, a.vertices, extra), prog="./emc sample")
+    if rc == 0:
+        files = [out_dir / n for n in ("scene.blend", "sample.glb", "sample.abc", "track.npz",
+                                       "track.diagnostics.json")]
+        print(f"\nsample done in {time.monotonic() - t0:.0f} s; wrote:")
+        for f in files:
+            print(f"  {f}" + ("" if f.exists() else "  (missing!)"))
+    return rc
 
 
 VERBS = {
+    "sample": _sample,
+    "track": _track,
+    "scene": _scene,
+    "import": _import,
     "test": _test,
     "build": _build,
-    "import": _import,
 }
 
 
