@@ -78,7 +78,10 @@ class TrackerSettings:
     """
 
     weights: ForceWeights = field(default_factory=ForceWeights)
-    integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=80))
+    # tol 0.03 edge lengths: on the sample the 99th-percentile step of a frame's deformation
+    # settles at a noise floor of 0.02-0.025 edge lengths (F_e against F_i), so the integrator's
+    # default 0.01 would never be reached and every frame would run to max_iterations.
+    integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=80, tol=0.03))
     initial_integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=150))
     vertices: int = 5000                 # frame-0 mesh vertex count (visual hull remeshed)
     hull_resolution: int = 96            # voxels along the hull's longest side
