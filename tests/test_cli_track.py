@@ -413,3 +413,14 @@ def test_emc_sample_two_frames(tmp_path):
     assert load_track(tmp_path / "s" / "track.npz").frames.tolist() == [0, 1]
     _, keys, _, _, _ = _blend_summary(tmp_path / "s" / "scene.blend")
     assert list(keys.values()) == [["emc_frame_0000", "emc_frame_0001"]]
+
+
+def test_failure_midway_exits_3_and_keeps_frames(capsys, tmp_path):
+    # frame 2 has an empty silhouette in every camera: it cannot be observed at all
+    cap = make_capture(tmp_path / "dark", cams=4, empty_masks={(i, 2) for i in range(4)})
+    out = tmp_path / "t.npz"
+    code, err = _main(capsys, "--capture", cap, "--out", out, *FAST)
+    assert code == 3, err
+    assert "tracking failed: frame 2" in err and "rerun the same command" in err
+    assert "resume after frame 1" in err
+    assert load_track(out).frames.tolist() == [0, 1]      # the frames done are kept
