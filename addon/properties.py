@@ -296,16 +296,20 @@ def tracker_settings(settings):
     Every field the sidebar shows is copied; the rest keep core's defaults (so the UI and the
     headless command track alike when they set the same properties).
     """
-    from ..core.deform import IntegratorSettings
+    import dataclasses
+
     from ..core.forces import ForceWeights
     from ..core.tracker import TrackerSettings
+
+    defaults = TrackerSettings()
 
     w, i, t = settings.forces, settings.initial, settings.tracking
     return TrackerSettings(
         weights=ForceWeights(_f(w.alpha), _f(w.beta), _f(w.gamma), _f(w.delta),
                              _f(w.epsilon), _f(w.zeta)),
-        integrator=IntegratorSettings(max_iterations=int(t.max_iterations)),
-        initial_integrator=IntegratorSettings(max_iterations=int(i.iterations)),
+        integrator=dataclasses.replace(defaults.integrator, max_iterations=int(t.max_iterations)),
+        initial_integrator=dataclasses.replace(defaults.initial_integrator,
+                                               max_iterations=int(i.iterations)),
         vertices=int(i.vertices), hull_resolution=int(i.hull_resolution),
         hull_tolerance=int(i.hull_tolerance), flow_hull_resolution=int(t.flow_hull_resolution),
         visibility_scale=_f(t.visibility_scale), classify_motion=bool(t.classify_motion),

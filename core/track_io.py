@@ -56,6 +56,12 @@ class CheckpointMismatch(TrackFileError):
 
 
 # -- atomic writes -----------------------------------------------------------------------------
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _atomic_write(path: Path, write) -> None:
     """Call ``write(fileobj)`` on a temporary file beside ``path``, then ``os.replace`` it."""
     path = Path(path)
@@ -66,6 +72,9 @@ def _atomic_write(path: Path, write) -> None:
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        # mkstemp makes the file owner-only; give it the permissions a plain open() would
+        # (farm nodes often read results as another user of the same group)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         try:

@@ -364,8 +364,16 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
     frames = [int(f) for f in frames]
     if not frames:
         raise TrackError("no frames to track")
+    def observe(number):
+        try:
+            return get_frame(number)
+        except TrackError:
+            raise
+        except ValueError as e:  # ObservationError, FootageError, SilhouetteError, ...
+            raise TrackError(f"frame {number}: {e}", number) from e
+
     if resume is None:
-        first = get_frame(frames[0])
+        first = observe(frames[0])
         V, F, d = initial_state(first, settings, template, log)
         state = _State(F, V.copy(), V, V.copy(), first, frames[0])
         yield FrameResult(frames[0], V, d, faces=F)
@@ -387,7 +395,7 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
     for f in todo:
         if cancel is not None and cancel.is_set():
             return
-        frame = get_frame(f)
+        frame = observe(f)
         try:
             res = track_frame(state, frame, settings, springs0, cancel)
         except DivergenceError as e:
@@ -490,7 +498,12 @@ def run(get_frame, frames, out, settings: TrackerSettings | None = None, templat
     except TrackError as e:
         error = e
         e.done = list(done_frames)
-    complete = error is None and done_frames == frames
+    except BaseException:
+        # Ctrl-C or an unexpected error: the checkpoint is intact; write what is done, then
+        # let it propagate.
+        finish(False)
+        raise
+    complete = error is None and set(frames) <= set(done_frames)
     finish(complete)
     if error is not None:
         raise error
