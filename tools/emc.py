@@ -129,6 +129,13 @@ def _sample(argv):
     return rc
 
 
+def _bench(argv):
+    """Ground-truth benchmark: tracker vs baselines on the rendered captures -> BENCHMARKS.md (tools/bench.py)"""
+    from tools import bench
+
+    return bench.main(argv)
+
+
 VERBS = {
     "sample": _sample,
     "track": _track,
@@ -136,6 +143,7 @@ VERBS = {
     "import": _import,
     "test": _test,
     "build": _build,
+    "bench": _bench,
 }
 
 
