@@ -357,11 +357,4 @@ classes = (EMC_PT_import, EMC_PT_silhouettes, EMC_PT_initial_mesh, EMC_PT_track,
            EMC_PT_track_settings, EMC_PT_forces, EMC_PT_diagnostics, EMC_PT_export)
 
 
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -70,11 +70,4 @@ class EMC_OT_about(bpy.types.Operator):
 classes = (EMC_OT_about,)
 
 
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -204,11 +204,4 @@ class EMC_OT_build_initial_mesh(bpy.types.Operator):
 classes = (EMC_OT_build_initial_mesh,)
 
 
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -49,11 +49,4 @@ class EMC_OT_look_through(bpy.types.Operator):
 classes = (EMC_OT_look_through,)
 
 
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -186,11 +186,4 @@ class EMC_OT_clear_silhouette_preview(bpy.types.Operator):
 classes = (EMC_OT_preview_silhouettes, EMC_OT_clear_silhouette_preview)
 
 
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -281,11 +281,4 @@ class EMC_OT_track(bpy.types.Operator):
 classes = (EMC_OT_track,)
 
 
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

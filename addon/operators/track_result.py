@@ -144,11 +144,4 @@ class EMC_OT_export_alembic(bpy.types.Operator, _ExportResult):
 classes = (EMC_OT_load_track, EMC_OT_export_gltf, EMC_OT_export_alembic)
 
 
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)
