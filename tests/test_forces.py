@@ -4,7 +4,7 @@ import pytest
 
 from _sphere_scene import sphere_frame
 from elastic_mesh_capture.core.forces import (ForceNormalizer, ForceWeights, View, normalize_max,
-                                              total_force, _contour_distance)
+                                              total_force)
 from elastic_mesh_capture.core.forces.drift import drift_force, line_potential, nearest_lines
 from elastic_mesh_capture.core.forces.inertia import inertia_force, predict
 from elastic_mesh_capture.core.forces.photometric import photometric_energy, photometric_force
@@ -57,10 +57,12 @@ def test_normalizer_robust_and_running():
     assert np.allclose(h[keep], g[keep] * 0.1)
 
 
-def test_contour_distance_labels():
+def test_view_contour_distance_labels(scene):
     m = np.zeros((40, 50), bool)
     m[10:30, 15:35] = True
-    d, near = _contour_distance(m)
+    cam = scene.views[0].camera.with_(width=50, height=40)
+    view = View(cam, np.zeros((40, 50, 3), np.float32), m)
+    d, near = view.contour_distance, view.contour_nearest
     assert d[20, 25] == pytest.approx(9.0)                   # 9 px to row 29 / column 34
     assert tuple(near[20, 2]) == (15.0, 20.0)                # left of the box -> its left edge
     assert d[10, 20] == 0 and m[near[5, 5, 1].astype(int), near[5, 5, 0].astype(int)]

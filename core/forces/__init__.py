@@ -54,36 +54,6 @@ class ForceInputError(ValueError):
     """Inputs to a force with the wrong shape or content; the message names what is wrong."""
 
 
-def _contour_distance(mask: np.ndarray):
-    """Distance (H, W) float32 in pixels from every pixel to the nearest contour pixel of
-    ``mask``, and that pixel's coordinates (H, W, 2) float32 as ``(x, y)``.
-
-    The contour is the inner boundary of the silhouette: mask pixels with a 4-neighbour
-    outside the mask (the image border does not count as outside). Private fallback used
-    until/unless :func:`core.silhouettes.distance_to_contour` is available.
-    """
-    import cv2
-
-    m = mask.astype(np.uint8)
-    inner = (m > 0) & (cv2.erode(m, np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8),
-                                 borderType=cv2.BORDER_REPLICATE) == 0)
-    H, W = m.shape
-    if not inner.any():
-        return (np.full((H, W), np.inf, np.float32), np.full((H, W, 2), np.nan, np.float32))
-    src = (~inner).astype(np.uint8)
-    dist, labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE,
-                                                   labelType=cv2.DIST_LABEL_PIXEL)
-    ys, xs = np.nonzero(inner)
-    lut = np.zeros((int(labels.max()) + 1, 2), np.float32)
-    lut[labels[ys, xs]] = np.stack([xs, ys], axis=1)
-    nearest = lut[labels]
-    # distanceTransform's label nearest is exact but its distance is the mask approximation;
-    # recompute the true Euclidean distance to the labelled pixel
-    gy, gx = np.mgrid[0:H, 0:W].astype(np.float32)
-    dist = np.hypot(nearest[..., 0] - gx, nearest[..., 1] - gy).astype(np.float32)
-    return dist, nearest
-
-
 @dataclass(eq=False)
 class View:
     """One camera's observation at one frame.
@@ -151,16 +121,14 @@ class View:
 
     def _contour(self):
         def f():
+            from ..silhouettes import SilhouetteError, distance_to_contour
+
             try:
-                from ..silhouettes import distance_to_contour  # noqa: F401
-            except ImportError:
-                distance_to_contour = None
-            if distance_to_contour is not None:
-                try:
-                    return _adapt_contour(distance_to_contour(self.mask), self.mask.shape)
-                except Exception:
-                    pass
-            return _contour_distance(self.mask)
+                dist, nearest = distance_to_contour(self.mask, camera=self.camera.name)
+            except SilhouetteError:  # no contour at all (an empty or full mask)
+                H, W = self.mask.shape
+                return (np.full((H, W), np.inf, np.float32), np.full((H, W, 2), np.nan, np.float32))
+            return dist, nearest.astype(np.float32)
         return self._cached("contour", f)
 
     @property
@@ -172,17 +140,6 @@ class View:
     def contour_nearest(self) -> np.ndarray:
         """(H, W, 2) float32: ``(x, y)`` of the nearest observed-contour pixel."""
         return self._contour()[1]
-
-
-def _adapt_contour(result, shape):
-    """Accept :func:`core.silhouettes.distance_to_contour`'s ``(dist, nearest)`` if its nearest
-    map is ``(H, W, 2)`` in ``(x, y)`` order; anything else raises (then the fallback is used)."""
-    dist, nearest = result
-    dist = np.asarray(dist, np.float32)
-    nearest = np.asarray(nearest, np.float32)
-    if dist.shape != shape or nearest.shape != shape + (2,):
-        raise ValueError("unexpected distance_to_contour layout")
-    return dist, nearest
 
 
 @dataclass
