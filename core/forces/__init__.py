@@ -71,7 +71,7 @@ class View:
     (image-gradient magnitude, for Eq. (13)), :attr:`contour_distance` and
     :attr:`contour_nearest` (for the silhouette force; from
     :func:`core.silhouettes.distance_to_contour`, whose contour is the inner boundary with
-    8-neighbours, with a private 4-neighbour fallback for masks it refuses, e.g. a full frame).
+    8-neighbours; a mask with no contour (empty or full) gives infinite distances).
     """
 
     camera: Camera
