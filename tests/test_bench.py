@@ -1,0 +1,125 @@
+"""tools/bench.py: the report and summaries are built from the measured numbers (synthetic input,
+no tracker run)."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+from tools import bench  # noqa: E402
+
+
+def _frame(f, drift, iou_min, si=0, to_gt=0.002, from_gt=0.003, secs=1.5):
+    d = {"frame": f, "to_gt": to_gt, "from_gt": from_gt, "sd": (to_gt + from_gt) / 2,
+         "iou_min": iou_min, "iou_mean": iou_min + 0.01, "self_intersections": si,
+         "seconds": secs, "stage_seconds": {"deform": 1.0, "motion_flow": 0.25}}
+    if drift is not None:
+        d.update(drift_mean=drift, drift_max=3 * drift)
+    return d
+
+
+def _results():
+    tr = [_frame(0, 0.001, 0.97), _frame(1, 0.004, 0.96), _frame(2, 0.0123, 0.9412, si=2)]
+    vh = [_frame(f, None, 0.99) for f in range(3)]
+    st = [_frame(f, 0.02 * f, 0.8 - 0.1 * f) for f in range(3)]
+    cap = {"cameras": 8, "resolution": [320, 240], "frames": [0, 1, 2], "height": 1.5,
+           "gt_vertices": 100, "gt_motion": {"mean": 0.0153, "max": 0.036},
+           "gt_motion_per_frame": [None, 0.015, 0.016], "command": "./emc bench --captures toy",
+           "methods": {
+               "tracker": {"frames": tr, "summary": bench.summarize_method(tr[1:], {
+                   "vertices": 500, "topology_constant": True, "texture_error": 12.34,
+                   "seconds_per_frame_median": 1.5, "stage_seconds_median": {"deform": 1.0},
+                   "peak_memory_mb": 321.0, "frames_done": 3, "frames_asked": 3})},
+               "visual_hull": {"frames": vh, "summary": bench.summarize_method(vh, {"topology_constant": False})},
+               "static": {"frames": st, "summary": bench.summarize_method(st, {"topology_constant": True})}},
+           "legs": {"z_cut": 0.7, "frames": [
+               {"frame": 0, "gt_gap": 0.1, "hull_components": 2, "track_components": 2, "track_gap": 0.09},
+               {"frame": 1, "gt_gap": 0.001, "hull_components": 1, "track_components": 2, "track_gap": 0.004},
+               {"frame": 2, "gt_gap": 0.001, "hull_components": 1, "track_components": 1, "track_gap": 0.0}]}}
+    variants = {"full model": {"texture_error": 9.82, "silhouette_error": 0.02, "iou_min": 0.96,
+                               "drift_mean_mean": 0.003, "drift_max_worst": 0.01,
+                               "self_intersections_max": 0, "frames_done": 5, "error": None,
+                               "drift_per_frame": [0.001, 0.003], "iou_per_frame": [0.97, 0.96]},
+                "alpha = 0": {"texture_error": 10.5, "silhouette_error": 0.03, "frames_done": 5,
+                              "drift_per_frame": [0.001, 0.004], "iou_per_frame": [0.97, 0.95]},
+                "beta = 0": {"texture_error": 9.9, "silhouette_error": 0.01, "frames_done": 3,
+                             "error": "frame 3: diverged", "drift_per_frame": [0.001],
+                             "iou_per_frame": [0.9]},
+                "Eq. (14) off": {"texture_error": 10.20, "silhouette_error": 0.02, "frames_done": 5,
+                                 "drift_per_frame": [0.001, 0.002], "iou_per_frame": [0.97, 0.96]}}
+    return {"machine": {"hostname": "box", "cpu": "Toy CPU", "cores": 2, "load_average": [1.0, 1.0, 1.0]},
+            "command": "./emc bench", "seconds": 123.4,
+            "captures": {"toy": cap},
+            "ablations": {"capture": "toy", "frames": [0, 1, 2, 3, 4], "variants": variants,
+                          "command": "./emc bench --ablation-capture toy"},
+            "speed": {"skipped": "the scale capture is not rendered"}}
+
+
+def test_summary_takes_worst_frames():
+    fr = [_frame(0, 0.001, 0.97), _frame(1, 0.004, 0.93, si=3)]
+    s = bench.summarize_method(fr)
+    assert s["drift_mean_worst"] == pytest.approx(0.004)
+    assert s["drift_mean_mean"] == pytest.approx(0.0025)
+    assert s["drift_max_worst"] == pytest.approx(0.012)
+    assert s["iou_min"] == pytest.approx(0.93)
+    assert s["self_intersections_max"] == 3
+    assert s["silhouette_error"] == pytest.approx(np.mean([1 - 0.98, 1 - 0.94]))
+
+
+def test_report_holds_the_given_numbers():
+    md = bench.build_report(_results())
+    assert "host `box`, CPU Toy CPU, 2 logical cores" in md
+    assert "whole bench run: 123 s" in md
+    # tracker row: mean of the per-frame drift means over frames 1-2, worst frame, worst max
+    assert "| tracker (full model) | 0.82 % (1.23 %) | 3.69 % |" in md
+    assert "| per-frame visual hull | n/a (no correspondence) |" in md
+    # acceptance lines computed from the frames, not typed
+    assert "worst 1.23 % -> **FAIL**" in md
+    assert "min 0.9412 -> **FAIL**" in md
+    assert "max 2 -> **FAIL**" in md
+    assert "texture error 12.34" in md
+    assert "Reproduce: `./emc bench --captures toy`" in md
+    assert "| 2 | 1.60 % | 1.23 % | 3.69 % |" in md      # per-frame row with the GT motion
+    # legs: the hull fuses at frames 1 and 2, the tracker keeps them apart at frame 1 only
+    assert "frames [1, 2]; at 1 of those 2 frames" in md
+    # ablations and the paper's claims
+    assert "| beta = 0 |" in md and "| 3 (stopped) |" in md
+    assert "| full model |" in md and "| 5 |" in md
+    assert "9.82 (full) vs 10.5 (alpha = 0) -> **reproduces**" in md
+    assert "0.02 (full) vs 0.01 (beta = 0) -> **does not reproduce**" in md
+    assert "9.82 (full) vs 10.2 (Eq. (14) off) -> **reproduces**" in md
+    assert "Skipped: the scale capture is not rendered" in md
+
+
+def test_report_survives_json_round_trip(tmp_path):
+    """results.json turns NaN into null and back; the report reads n/a, not 'nan'."""
+    import json
+
+    r = _results()
+    r["captures"]["toy"]["methods"]["tracker"]["summary"]["texture_error"] = float("nan")
+    p = tmp_path / "results.json"
+    bench._save(r, p)
+    back = bench._denull(json.loads(p.read_text()))
+    md = bench.build_report(back)
+    assert "texture error n/a" in md
+    assert "nan" not in md.lower().replace("nanmean", "")
+
+
+def test_plots_written(tmp_path):
+    pytest.importorskip("matplotlib")
+    paths = bench.write_plots(_results(), tmp_path)
+    names = sorted(p.name for p in paths)
+    assert names == ["ablations_drift.png", "toy_drift.png", "toy_iou.png"]
+    assert all(p.stat().st_size > 1000 and p.read_bytes()[:4] == b"\x89PNG" for p in paths)
+
+
+def test_components_below_counts_legs():
+    from elastic_mesh_capture.core.mesh import icosphere
+
+    V, F = icosphere(2, 0.1)
+    V2 = np.vstack([V + [0.3, 0, 0], V - [0.3, 0, 0]])
+    F2 = np.vstack([F, F + len(V)]).astype(np.int32)
+    assert bench.components_below(V2, F2, 1.0) == 2
+    assert bench.components_below(V2, F2, -1.0) == 0

@@ -1,0 +1,1001 @@
+"""The ground-truth benchmark (issue 6): the tracker and its baselines on rendered captures.
+
+For each capture (default: the committed small ones, ``samples/sample``, ``samples/kimono``,
+``samples/crossing``; ``--full``: the full-size ones from ``samples/render_capture.ensure_capture``)
+it runs, side by side and on the same frames:
+
+* ``tracker``: :func:`core.tracker.track` with the full model (frames streamed from disk by
+  :class:`core.observations.FrameLoader`);
+* ``visual_hull``: the per-frame visual hull alone (:func:`core.visual_hull.visual_hull_mesh`,
+  remeshed to the tracker's vertex count; no correspondence, so surface distance and IoU only);
+* ``nricp``: non-rigid ICP tracking of the tracker's frame-0 mesh onto each frame's visual hull
+  (``trimesh.registration.nricp_amberg``, Amberg et al. 2007), each frame starting from the
+  previous result;
+* ``static``: the frame-0 mesh held still (the floor).
+
+and scores every frame with :mod:`core.metrics`: correspondence drift (tied to the ground truth
+at frame 0 by :func:`~core.metrics.bind_to_surface`), surface distance, silhouette IoU per
+camera, self-intersecting face pairs, topology constancy, time per frame and per stage, peak
+memory. On one capture (``--ablation-capture``, default kimono) the tracker is also run with each
+force ablated and with Eq. (14) off, over the first ``--ablation-frames`` frames, and the paper's
+texture error is measured. The crossing capture gets the legs analysis. Issue 3's checks
+(``tools/check_visual_hull.py`` on dome-lkB and dino, the sample's frame-0 mesh, hull speed) and
+the speed benchmark on the ``scale`` capture (when rendered) complete the report.
+
+Everything measured goes into ``docs/benchmarks/results.json``; ``BENCHMARKS.md`` and the PNG
+plots in ``docs/benchmarks/`` are generated from it (:func:`build_report`, :func:`write_plots`),
+so no number in the report is typed by hand.
+
+Surface distance: the ground truth is a union of interpenetrating closed tubes, so it has
+interior surface (an arm inside the torso) that no camera can see. Two one-sided means are
+reported, both divided by the subject's height: ``to_gt`` from area-uniform samples of the
+evaluated mesh to the whole ground-truth surface (accuracy), and ``from_gt`` from samples of the
+ground truth's *visible* surface (seen by at least one camera, depth-tested against the ground
+truth's own depth maps) to the evaluated mesh (completeness). ``sd`` is their mean.
+
+Usage::
+
+    ./emc bench                                   # small committed captures, everything
+    ./emc bench --captures kimono,crossing        # a subset (other sections kept from results.json)
+    ./emc bench --full                            # full-size captures from the cache
+    .venv/bin/python tools/bench.py --help
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import os
+import platform
+import socket
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+from tools.pkg import load_package  # noqa: E402
+
+DEFAULT_CAPTURES = ("sample", "kimono", "crossing")
+ABLATIONS = ("alpha", "beta", "gamma", "delta", "epsilon", "zeta")
+OUT_DIR = ROOT / "docs" / "benchmarks"
+REPORT = ROOT / "BENCHMARKS.md"
+PAPER = {"texture_error_off": 10.20, "texture_error_on": 9.82}
+
+
+# ============================================================================================
+# machine
+# ============================================================================================
+def machine_info() -> dict:
+    """Host name, CPU model (/proc/cpuinfo), logical cores, load average, library versions."""
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        load = None
+    return {"hostname": socket.gethostname(), "cpu": cpu, "cores": os.cpu_count(),
+            "load_average": load, "python": platform.python_version(),
+            "numpy": np.__version__, "platform": platform.platform(),
+            "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+
+
+# ============================================================================================
+# capture data
+# ============================================================================================
+class CaptureData:
+    """A capture on disk with its ground truth, frames streamed through a FrameLoader."""
+
+    def __init__(self, folder, name=None):
+        from elastic_mesh_capture.core.capture_file import load_capture
+        from elastic_mesh_capture.core.observations import FrameLoader
+
+        self.folder = Path(folder)
+        self.capture = load_capture(self.folder)
+        self.name = name or self.capture.name
+        if self.capture.ground_truth is None or not Path(self.capture.ground_truth).exists():
+            raise FileNotFoundError(f"{self.folder}: capture has no ground_truth.npz")
+        with np.load(self.capture.ground_truth) as z:
+            self.V_gt = z["vertices"].astype(np.float64)
+            self.F_gt = z["faces"].astype(np.int32)
+            self.gt_frames = [int(f) for f in z["frames"]]
+            self.part = z["part"].astype(np.int32)
+            self.part_names = [str(s) for s in z["part_names"]]
+            self.height = float(z["height"])
+        self.loader = FrameLoader(self.capture)
+        self.rig = self.capture.rig
+        self.frames = [f for f in self.capture.frame_numbers if f in self.gt_frames]
+        self._visible = {}
+
+    def gt(self, frame) -> np.ndarray:
+        return self.V_gt[self.gt_frames.index(int(frame))]
+
+    def frame(self, number):
+        return self.loader.frame(number)
+
+    def masks(self, number) -> dict:
+        key = self.capture.frame_key(number)
+        return {c.name: self.capture.masks.read(c.name, key) for c in self.rig}
+
+    def images(self, number) -> dict:
+        key = self.capture.frame_key(number)
+        return {c.name: self.capture.images.read(c.name, key, rgb=True)[..., :3] for c in self.rig}
+
+    def visible_gt_samples(self, frame, n: int = 20000, seed: int = 0) -> np.ndarray:
+        """Area-uniform samples of the ground truth's surface seen by at least one camera."""
+        if frame not in self._visible:
+            from elastic_mesh_capture.core.metrics import sample_surface
+            from elastic_mesh_capture.core.visibility import render_depth
+
+            V = self.gt(frame)
+            P = sample_surface(V, self.F_gt, n, seed)[0]
+            seen = np.zeros(len(P), bool)
+            tol = 0.003 * self.height
+            for cam in self.rig:
+                D = render_depth(V, self.F_gt, cam)
+                uv = cam.project(P)
+                z = cam.depth(P)
+                ij = np.round(uv).astype(np.int64)
+                ok = (z > 0) & (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < cam.width) & (ij[:, 1] < cam.height)
+                d = np.full(len(P), -np.inf)
+                d[ok] = D[ij[ok, 1], ij[ok, 0]]
+                seen |= ok & (z <= d + tol)
+            self._visible[frame] = P[seen]
+        return self._visible[frame]
+
+
+# ============================================================================================
+# metrics per frame
+# ============================================================================================
+def surface_metrics(V, F, data: CaptureData, frame, samples: int = 20000) -> dict:
+    """``to_gt``, ``from_gt`` (visible ground truth) and ``sd`` (their mean), each / height."""
+    from elastic_mesh_capture.core.metrics import point_mesh_distance, sample_surface
+
+    h = data.height
+    P = sample_surface(V, F, samples, 1)[0]
+    to_gt = float(point_mesh_distance(P, data.gt(frame), data.F_gt).mean()) / h
+    from_gt = float(point_mesh_distance(data.visible_gt_samples(frame), V, F).mean()) / h
+    return {"to_gt": to_gt, "from_gt": from_gt, "sd": 0.5 * (to_gt + from_gt)}
+
+
+def frame_metrics(V, F, data: CaptureData, frame, binding=None, intersections: bool = True) -> dict:
+    """All per-frame metrics of one mesh: drift (with a binding), surface distance, IoU."""
+    from elastic_mesh_capture.core import metrics as M
+
+    out = surface_metrics(V, F, data, frame)
+    if binding is not None:
+        d = M.correspondence_drift(V, binding, data.gt(frame), data.F_gt) / data.height
+        out.update(drift_mean=float(d.mean()), drift_max=float(d.max()))
+    ious = M.silhouette_ious(V, F, data.rig, data.masks(frame))
+    vals = np.array([v for v in ious.values() if np.isfinite(v)])
+    out.update(iou_min=float(vals.min()), iou_mean=float(vals.mean()), iou=ious)
+    if intersections:
+        out["self_intersections"] = int(M.self_intersection_count(V, F))
+    return out
+
+
+def components_below(V, F, z_cut: float) -> int:
+    """Connected components of the part of a mesh whose faces lie entirely below ``z_cut``."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    keep = F[(V[F][:, :, 2] < z_cut).all(axis=1)]
+    if len(keep) == 0:
+        return 0
+    used, inv = np.unique(keep, return_inverse=True)
+    inv = inv.reshape(keep.shape)
+    e = np.concatenate([inv[:, [0, 1]], inv[:, [1, 2]]])
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(used), len(used)))
+    return int(connected_components(A, directed=False)[0])
+
+
+def vertex_parts(binding, data: CaptureData) -> np.ndarray:
+    """Ground-truth part label of each tracked vertex, through its frame-0 binding."""
+    corner = np.argmax(binding.bary, axis=1)
+    return data.part[data.F_gt[binding.face, corner]]
+
+
+def legs_metrics(V, F, labels, data: CaptureData, frame, z_cut: float) -> dict:
+    """Gap between the left- and right-leg vertices below ``z_cut`` / height, and components."""
+    from scipy.spatial import cKDTree
+
+    li, ri = data.part_names.index("left_leg"), data.part_names.index("right_leg")
+    A = V[(labels == li) & (V[:, 2] < z_cut)]
+    B = V[(labels == ri) & (V[:, 2] < z_cut)]
+    gap = float(cKDTree(B).query(A)[0].min()) / data.height if len(A) and len(B) else float("nan")
+    return {"gap": gap, "components": components_below(V, F, z_cut)}
+
+
+def gt_leg_gap(data: CaptureData, frame, z_cut: float) -> float:
+    from scipy.spatial import cKDTree
+
+    V = data.gt(frame)
+    li, ri = data.part_names.index("left_leg"), data.part_names.index("right_leg")
+    A = V[(data.part == li) & (V[:, 2] < z_cut)]
+    B = V[(data.part == ri) & (V[:, 2] < z_cut)]
+    return float(cKDTree(B).query(A)[0].min()) / data.height
+
+
+def texture_errors(Vs, F, data: CaptureData, frames) -> list:
+    """The paper's texture error for each consecutive pair of tracked frames (t, t+1)."""
+    from elastic_mesh_capture.core.metrics import texture_error
+
+    out = []
+    imgs = {frames[0]: data.images(frames[0])}
+    for a, b, Va, Vb in zip(frames[:-1], frames[1:], Vs[:-1], Vs[1:]):
+        imgs[b] = data.images(b)
+        out.append(float(texture_error(Va, Vb, F, data.rig, imgs[a], imgs[b])))
+        imgs.pop(a)
+    return out
+
+
+# ============================================================================================
+# methods
+# ============================================================================================
+def run_tracker(data: CaptureData, frames, settings, resume=None, log=print) -> dict:
+    """Track ``frames``; returns V per frame, faces, diagnostics, wall seconds per frame.
+
+    With ``resume`` (the first frame's mesh) the first frame is not re-built. A frame whose
+    tracking fails ends the run (``error`` names it); the frames done are kept.
+    """
+    from elastic_mesh_capture.core.tracker import TrackError, track
+
+    Vs, diags, secs = [], [], []
+    F = None if resume is None else np.asarray(resume["faces"], np.int32)
+    if resume is not None:
+        Vs.append(np.asarray(resume["V"], np.float64))
+        diags.append({"frame": int(frames[0]), "stage": "resumed"})
+        secs.append(float("nan"))
+    error = None
+    t0 = time.perf_counter()
+    try:
+        for res in track(data.frame, frames, settings, resume=resume):
+            dt = time.perf_counter() - t0
+            if res.faces is not None:
+                F = np.asarray(res.faces, np.int32)
+            Vs.append(np.asarray(res.V, np.float64))
+            diags.append(res.diagnostics)
+            secs.append(dt)
+            log(f"    frame {res.frame}: {dt:.1f} s")
+            t0 = time.perf_counter()
+    except TrackError as e:
+        error = str(e)
+        log(f"    stopped: {e}")
+    return {"V": Vs, "F": F, "diagnostics": diags, "seconds": secs, "error": error}
+
+
+def per_frame_hulls(data: CaptureData, frames, vertices: int, resolution: int) -> tuple:
+    """Visual hull mesh of every frame (remeshed to ``vertices``) and the seconds each took."""
+    from elastic_mesh_capture.core.capture import Rig
+    from elastic_mesh_capture.core.visual_hull import visual_hull_mesh
+
+    meshes, secs = [], []
+    for f in frames:
+        fr = data.frame(f)
+        t0 = time.perf_counter()
+        meshes.append(visual_hull_mesh([v.mask for v in fr.views], Rig(fr.cameras),
+                                       target_vertices=vertices, resolution=resolution, frame=f))
+        secs.append(time.perf_counter() - t0)
+    return meshes, secs
+
+
+def nricp_track(V0, F, hulls, height: float, iterations: int = 5) -> tuple:
+    """Non-rigid ICP tracking: the mesh of t registered onto the hull of t+1, frame by frame.
+
+    ``trimesh.registration.nricp_amberg`` with its default stiffness schedule (smoothness
+    0.01, 0.02, 0.03, 0.01; normal weight 0.5 then 0) at ``iterations`` iterations per step
+    (trimesh's default is 10; 5 halves the cost with little loss), matches closer than 5 % of
+    the height, nearest vertices by k-d tree (``use_faces=False``: 2-3x faster, and the hull
+    is dense). Returns the vertices per frame (the first is ``V0``) and seconds per frame.
+    """
+    import trimesh
+    from trimesh.registration import nricp_amberg
+
+    steps = [[0.01, 0, 0.5, iterations], [0.02, 0, 0.5, iterations], [0.03, 0, 0.5, iterations],
+             [0.01, 0, 0.0, iterations]]
+    Vs, secs = [np.asarray(V0, np.float64)], [0.0]
+    for Vh, Fh in hulls[1:]:
+        t0 = time.perf_counter()
+        src = trimesh.Trimesh(Vs[-1], F, process=False)
+        tgt = trimesh.Trimesh(Vh, Fh, process=False)
+        Vs.append(np.asarray(nricp_amberg(src, tgt, steps=steps, distance_threshold=0.05 * height,
+                                          use_faces=False), np.float64))
+        secs.append(time.perf_counter() - t0)
+    return Vs, secs
+
+
+def summarize_method(per_frame: list, extra: dict | None = None) -> dict:
+    """Sequence summary of per-frame metric dicts (max drift, min IoU, ...)."""
+    s = {}
+    keys = {k for d in per_frame for k in d}
+    for k in ("drift_mean", "drift_max", "sd", "to_gt", "from_gt", "iou_mean"):
+        if k in keys:
+            vals = [d[k] for d in per_frame if k in d]
+            s[f"{k}_mean"] = float(np.mean(vals))
+            s[f"{k}_worst"] = float(np.min(vals) if k.startswith("iou") else np.max(vals))
+    if "iou_min" in keys:
+        s["iou_min"] = float(min(d["iou_min"] for d in per_frame))
+        s["silhouette_error"] = float(np.mean([1.0 - d["iou_mean"] for d in per_frame]))
+    if "self_intersections" in keys:
+        s["self_intersections_max"] = int(max(d["self_intersections"] for d in per_frame))
+    s.update(extra or {})
+    return s
+
+
+def _strip(diag: dict) -> dict:
+    return {k: v for k, v in diag.items() if k in ("frame", "stage", "iterations", "converged",
+                                                   "rigid_clusters", "textured_vertices",
+                                                   "repulsion_pairs", "seconds", "stage_seconds")}
+
+
+def bench_capture(data: CaptureData, settings, args, log=print) -> tuple[dict, dict]:
+    """Every method on one capture. Returns (JSON-able results, the tracker run for reuse)."""
+    from elastic_mesh_capture.core.metrics import bind_to_surface, peak_memory_mb, topology_constant
+
+    frames = data.frames[: args.frames] if args.frames else data.frames
+    t_start = time.perf_counter()
+    log(f"[{data.name}] tracker on frames {frames[0]}-{frames[-1]} ({len(data.rig)} cameras)")
+    run = run_tracker(data, frames, settings, log=log)
+    F, Vs = run["F"], run["V"]
+    binding = bind_to_surface(Vs[0], data.gt(frames[0]), data.F_gt)
+    done = frames[: len(Vs)]
+    methods = {}
+    tr = [dict(frame=f, **frame_metrics(V, F, data, f, binding)) for f, V in zip(done, Vs)]
+    for d, sec, dg in zip(tr, run["seconds"], run["diagnostics"]):
+        d["seconds"] = sec
+        d["stage_seconds"] = dg.get("stage_seconds", {})
+    tex = texture_errors(Vs, F, data, done) if len(Vs) > 1 else []
+    track_secs = [s for s in run["seconds"][1:] if np.isfinite(s)]
+    stage_keys = sorted({k for d in tr[1:] for k in d["stage_seconds"]})
+    stages = {k: float(np.median([d["stage_seconds"].get(k, 0.0) for d in tr[1:]])) for k in stage_keys}
+    methods["tracker"] = {"frames": tr, "summary": summarize_method(tr, {
+        "topology_constant": True, "vertices": int(len(Vs[0])), "error": run["error"],
+        "texture_error": float(np.mean(tex)) if tex else float("nan"),
+        "initial_seconds": run["seconds"][0],
+        "seconds_per_frame_median": float(np.median(track_secs)) if track_secs else float("nan"),
+        "stage_seconds_median": stages, "peak_memory_mb": peak_memory_mb(),
+        "frames_done": len(Vs), "frames_asked": len(frames)})}
+    log(f"[{data.name}] per-frame visual hulls")
+    hulls, hsecs = per_frame_hulls(data, frames, len(Vs[0]), settings.hull_resolution)
+    vh = [dict(frame=f, **frame_metrics(Vh, Fh, data, f, None), seconds=s,
+               vertices=int(len(Vh))) for f, (Vh, Fh), s in zip(frames, hulls, hsecs)]
+    methods["visual_hull"] = {"frames": vh, "summary": summarize_method(vh, {
+        "topology_constant": bool(topology_constant([Fh for _, Fh in hulls])),
+        "seconds_per_frame_median": float(np.median(hsecs))})}
+    st = [dict(frame=f, **frame_metrics(Vs[0], F, data, f, binding, intersections=(i == 0)))
+          for i, f in enumerate(frames)]
+    for d in st[1:]:
+        d["self_intersections"] = st[0]["self_intersections"]
+    methods["static"] = {"frames": st, "summary": summarize_method(st, {"topology_constant": True})}
+    if not args.skip_nricp:
+        log(f"[{data.name}] non-rigid ICP (trimesh nricp_amberg)")
+        Vn, nsecs = nricp_track(Vs[0], F, hulls, data.height, args.nricp_iterations)
+        nr = [dict(frame=f, **frame_metrics(V, F, data, f, binding), seconds=s)
+              for f, V, s in zip(frames, Vn, nsecs)]
+        ntex = texture_errors(Vn, F, data, frames)
+        methods["nricp"] = {"frames": nr, "summary": summarize_method(nr, {
+            "topology_constant": True, "texture_error": float(np.mean(ntex)),
+            "seconds_per_frame_median": float(np.median(nsecs[1:]))})}
+    out = {"name": data.name, "folder": str(data.folder), "height": data.height,
+           "cameras": len(data.rig), "resolution": [data.rig[0].width, data.rig[0].height],
+           "gt_vertices": int(data.V_gt.shape[1]), "frames": [int(f) for f in frames],
+           "gt_motion": gt_motion(data, frames), "methods": methods,
+           "diagnostics": [_strip(d) for d in run["diagnostics"]]}
+    if "left_leg" in data.part_names and "right_leg" in data.part_names:
+        out["legs"] = legs_section(data, frames, Vs, F, binding, hulls)
+    out["seconds"] = time.perf_counter() - t_start
+    return out, {"V": Vs, "F": F, "frames": done, "binding": binding}
+
+
+def gt_motion(data: CaptureData, frames) -> dict:
+    """Ground-truth per-frame vertex displacement / height: mean and max over the capture."""
+    V = np.stack([data.gt(f) for f in frames])
+    d = np.linalg.norm(np.diff(V, axis=0), axis=2) / data.height
+    return {"mean": float(d.mean()), "max": float(d.max())}
+
+
+def legs_section(data: CaptureData, frames, Vs, F, binding, hulls) -> dict:
+    """Do the tracked legs stay apart where the per-frame hull fuses them? (crossing)"""
+    pel = data.part_names.index("pelvis") if "pelvis" in data.part_names else None
+    V0 = data.gt(frames[0])
+    z_cut = (float(V0[data.part == pel, 2].min()) if pel is not None else float(np.median(V0[:, 2]))) \
+        - 0.02 * data.height
+    labels = vertex_parts(binding, data)
+    rows = []
+    for i, f in enumerate(frames):
+        r = {"frame": int(f), "gt_gap": gt_leg_gap(data, f, z_cut),
+             "hull_components": components_below(hulls[i][0], hulls[i][1], z_cut)}
+        if i < len(Vs):
+            m = legs_metrics(Vs[i], F, labels, data, f, z_cut)
+            r.update(track_gap=m["gap"], track_components=m["components"])
+        rows.append(r)
+    return {"z_cut": z_cut, "frames": rows}
+
+
+def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print) -> dict:
+    """Each force set to 0, and Eq. (14) off, against the full model, on the first frames."""
+    import dataclasses
+
+    n = min(args.ablation_frames, len(full_run["V"]))
+    frames = full_run["frames"][:n]
+    F = full_run["F"]
+    V0 = full_run["V"][0]
+    resume = {"frame": frames[0], "V": V0, "V_prev": V0, "faces": F, "rest": V0}
+    variants = {"full model": None}
+    for k in ABLATIONS:
+        variants[f"{k} = 0"] = dataclasses.replace(
+            settings, weights=dataclasses.replace(settings.weights, **{k: 0.0}))
+    variants["Eq. (14) off"] = dataclasses.replace(settings, texture_propagation=False)
+    t0 = time.perf_counter()
+    rows = {}
+    for name, st in variants.items():
+        if st is None:
+            Vs = full_run["V"][:n]
+            err = None
+        else:
+            log(f"[ablation {data.name}] {name}")
+            run = run_tracker(data, frames, st, resume=resume, log=log)
+            Vs, err = run["V"], run["error"]
+        pf = [frame_metrics(V, F, data, f, full_run["binding"]) for f, V in zip(frames, Vs)]
+        tex = texture_errors(Vs, F, data, frames[: len(Vs)]) if len(Vs) > 1 else []
+        rows[name] = summarize_method(pf[1:] if len(pf) > 1 else pf, {
+            "texture_error": float(np.mean(tex)) if tex else float("nan"),
+            "frames_done": len(Vs), "error": err,
+            "drift_per_frame": [d["drift_mean"] for d in pf],
+            "iou_per_frame": [d["iou_min"] for d in pf]})
+    return {"capture": data.name, "frames": [int(f) for f in frames], "variants": rows,
+            "seconds": time.perf_counter() - t0}
+
+
+# ============================================================================================
+# issue 3 checks and speed
+# ============================================================================================
+def _median_time(fn, repeat: int):
+    ts, out = [], None
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), ts, out
+
+
+def load_dome_frame():
+    """dome-lkB as a Frame (images and masks of the 20 cameras), or None when absent."""
+    import cv2
+
+    sys.path.insert(0, str(ROOT / "tools"))
+    import check_visual_hull as cvh
+    from elastic_mesh_capture.core.forces import Frame, View
+
+    if not (cvh.DATA / "dome-lkB").exists():
+        return None
+    rig, masks = cvh.load_dome()
+    views = []
+    for i, (cam, m) in enumerate(zip(rig, masks)):
+        img = cv2.imread(str(cvh.DATA / "dome-lkB" / "images" / f"lkB_{i + 1:05d}.png"), cv2.IMREAD_COLOR)
+        if img is None:
+            raise FileNotFoundError(f"dome-lkB: no image for camera {cam.name}")
+        views.append(View(cam, cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0, m))
+    return Frame(0, views)
+
+
+def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, args, log=print) -> dict:
+    """Issue 3's Done-when: the dome-lkB / dino check, the sample's frame-0 mesh, speed."""
+    from elastic_mesh_capture.core.capture import Rig
+    from elastic_mesh_capture.core.forces.photometric import photometric_energy
+    from elastic_mesh_capture.core.initial_mesh import initial_mesh
+    from elastic_mesh_capture.core.forces import ForceWeights
+    from elastic_mesh_capture.core.mesh import edge_lengths, vertex_normals
+    from elastic_mesh_capture.core.metrics import surface_distance
+    from elastic_mesh_capture.core.visibility import visible_vertices
+    from elastic_mesh_capture.core.visual_hull import hull_mesh, visual_hull, visual_hull_mesh
+
+    out = {}
+    t0 = time.perf_counter()
+    if sample is not None and sample_run is not None:
+        f0 = sample_run["frames"][0]
+        fr = sample.frame(f0)
+        masks, rig = [v.mask for v in fr.views], Rig(fr.cameras)
+        Vh, Fh = visual_hull_mesh(masks, rig, target_vertices=settings.vertices,
+                                  resolution=settings.hull_resolution, frame=f0)
+        V0, F0 = sample_run["V"][0], sample_run["F"]
+        Vgt = sample.gt(f0)
+        rows = {}
+        for name, (V, F) in (("raw visual hull", (Vh, Fh)), ("frame-0 mesh", (V0, F0))):
+            sd = surface_distance(V, F, Vgt, sample.F_gt)
+            vis = visible_vertices(V, F, fr.cameras, scale=settings.visibility_scale)
+            e = float(edge_lengths(V, F).mean())
+            E = photometric_energy(V, vertex_normals(V, F), fr.views, vis, e)
+            rows[name] = {"sd": sd["mean"] / sample.height, "sd_ab": sd["mean_ab"] / sample.height,
+                          "sd_ba": sd["mean_ba"] / sample.height,
+                          "sd_visible": surface_metrics(V, F, sample, f0)["sd"],
+                          "E_e_sum": float(np.nansum(E)), "E_e_mean": float(np.nanmean(E)),
+                          "vertices": int(len(V))}
+        out["sample_frame0"] = rows
+    buf = io.StringIO()
+    dome = None
+    try:
+        sys.path.insert(0, str(ROOT / "tools"))
+        import check_visual_hull as cvh
+
+        if (cvh.DATA / "dome-lkB").exists() and not args.skip_dome_check:
+            log("[issue 3] tools/check_visual_hull.py (dome-lkB leave-one-out, dino)")
+            with contextlib.redirect_stdout(buf):
+                ok = cvh.check_dome(100, 20000)
+                print()
+                ok &= cvh.check_dino(100, 10000)
+            out["check_visual_hull"] = {"ok": bool(ok), "output": buf.getvalue()}
+        dome = load_dome_frame()
+    except Exception as e:  # noqa: BLE001 - the report says what failed
+        out["check_visual_hull"] = {"ok": False, "output": buf.getvalue() + f"\nfailed: {e!r}"}
+    if dome is not None:
+        log("[issue 3] hull / initial-mesh speed on dome-lkB")
+        masks, rig = [v.mask for v in dome.views], Rig(dome.cameras)
+        t_hull, ts_hull, vol = _median_time(lambda: hull_mesh(visual_hull(masks, rig, resolution=100)),
+                                            args.repeat)
+
+        def hull_and_initial():
+            Vh, Fh = visual_hull_mesh(masks, rig, target_vertices=20000, resolution=100)
+            return initial_mesh(Vh, Fh, dome, weights=ForceWeights.intra_frame(),
+                                iterations=settings.initial_integrator.max_iterations,
+                                settings=settings.initial_integrator,
+                                visibility={"scale": settings.visibility_scale})
+
+        t_init, ts_init, res = _median_time(hull_and_initial, args.repeat_heavy)
+        out["speed"] = {"hull_1pct_seconds": t_hull, "hull_runs": ts_hull,
+                        "hull_vertices": int(len(vol[0])),
+                        "hull_initial_seconds": t_init, "hull_initial_runs": ts_init,
+                        "initial_vertices": int(len(res[0])), "cameras": len(rig),
+                        "resolution": [rig[0].width, rig[0].height]}
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def bench_speed(args, settings, log=print) -> dict:
+    """Seconds per frame on the ``scale`` capture (35k vertices, 15 cameras 1024x768), in a
+    subprocess so that its peak memory is the tracker's alone."""
+    import subprocess
+
+    sys.path.insert(0, str(ROOT / "samples"))
+    from render_capture import default_out
+
+    folder = default_out("scale", "full")
+    if not (folder / "render.json").exists():
+        return {"skipped": f"the scale capture is not rendered ({folder}); render it with "
+                           "`.venv/bin/python samples/render_capture.py scale --size full`"}
+    log("[speed] scale capture (subprocess)")
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--speed-worker", str(folder),
+           "--vertices", str(args.speed_vertices), "--speed-frames", str(args.speed_frames)]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        return {"skipped": f"speed worker failed: {p.stderr[-2000:]}"}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def speed_worker(folder, vertices: int, frames: int) -> dict:
+    from elastic_mesh_capture.core.metrics import peak_memory_mb
+    from elastic_mesh_capture.core.tracker import TrackerSettings
+
+    data = CaptureData(folder, "scale")
+    st = TrackerSettings(vertices=vertices)
+    fr = data.frames[:frames] if frames else data.frames
+    run = run_tracker(data, fr, st, log=lambda *a: print(*a, file=sys.stderr))
+    secs = run["seconds"][1:]
+    diags = run["diagnostics"][1:]
+    keys = sorted({k for d in diags for k in d.get("stage_seconds", {})})
+    return {"capture": str(folder), "vertices": int(len(run["V"][0])), "cameras": len(data.rig),
+            "resolution": [data.rig[0].width, data.rig[0].height], "frames": len(run["V"]),
+            "initial_seconds": run["seconds"][0],
+            "seconds_per_frame_median": float(np.median(secs)) if secs else float("nan"),
+            "seconds_per_frame": secs, "error": run["error"],
+            "stage_seconds_median": {k: float(np.median([d["stage_seconds"].get(k, 0.0) for d in diags]))
+                                     for k in keys},
+            "peak_memory_mb": peak_memory_mb()}
+
+
+# ============================================================================================
+# report
+# ============================================================================================
+def _pct(x, nd=2) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{100 * x:.{nd}f} %"
+
+
+def _num(x, fmt="{:.3f}") -> str:
+    if x is None:
+        return "n/a"
+    if isinstance(x, (bool, np.bool_)):
+        return "yes" if x else "no"
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    return "n/a" if not np.isfinite(x) else fmt.format(x)
+
+
+METHOD_TITLES = {"tracker": "tracker (full model)", "nricp": "non-rigid ICP onto hulls (trimesh)",
+                 "visual_hull": "per-frame visual hull", "static": "static frame-0 mesh"}
+
+
+def method_table(cap: dict) -> list[str]:
+    """Markdown rows: one line per method with the sequence summary."""
+    L = ["| method | drift mean (worst frame) | drift max | surface to GT | from visible GT | "
+         "IoU min | IoU mean | self-int. (max) | topology constant | s / frame (median) |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
+    for key in ("tracker", "nricp", "visual_hull", "static"):
+        if key not in cap["methods"]:
+            continue
+        s = cap["methods"][key]["summary"]
+        drift = (f"{_pct(s.get('drift_mean_mean'))} ({_pct(s.get('drift_mean_worst'))})"
+                 if "drift_mean_mean" in s else "n/a (no correspondence)")
+        L.append(f"| {METHOD_TITLES[key]} | {drift} | {_pct(s.get('drift_max_worst'))} | "
+                 f"{_pct(s.get('to_gt_mean'), 3)} | {_pct(s.get('from_gt_mean'), 3)} | "
+                 f"{_num(s.get('iou_min'), '{:.4f}')} | {_num(s.get('iou_mean_mean'), '{:.4f}')} | "
+                 f"{_num(s.get('self_intersections_max'))} | {_num(s.get('topology_constant'))} | "
+                 f"{_num(s.get('seconds_per_frame_median'), '{:.2f}')} |")
+    return L
+
+
+def frame_table(cap: dict) -> list[str]:
+    """Per-frame rows of the tracker (drift, surface, IoU, self-intersections, time)."""
+    L = ["| frame | GT motion | drift mean | drift max | surface to GT | from visible GT | IoU min | "
+         "IoU mean | self-int. | seconds |", "|---|---|---|---|---|---|---|---|---|---|"]
+    fr = cap["methods"]["tracker"]["frames"]
+    gt_steps = cap.get("gt_motion_per_frame") or [None] * len(fr)
+    for d, g in zip(fr, gt_steps):
+        L.append(f"| {d['frame']} | {_pct(g)} | {_pct(d.get('drift_mean'))} | {_pct(d.get('drift_max'))} | "
+                 f"{_pct(d['to_gt'], 3)} | {_pct(d['from_gt'], 3)} | {d['iou_min']:.4f} | "
+                 f"{d['iou_mean']:.4f} | {d.get('self_intersections', 'n/a')} | "
+                 f"{_num(d.get('seconds'), '{:.1f}')} |")
+    return L
+
+
+def acceptance(cap: dict) -> list[str]:
+    """Issue 4's Done-when on this capture, checked from the numbers (PASS/FAIL lines)."""
+    tr = cap["methods"]["tracker"]
+    fr = tr["frames"]
+    s = tr["summary"]
+    worst_drift = max(d.get("drift_mean", 0.0) for d in fr)
+    min_iou = min(d["iou_min"] for d in fr)
+    si = max(d.get("self_intersections", 0) for d in fr)
+    done = s.get("frames_done", len(fr)) == s.get("frames_asked", len(fr))
+    L = [f"- mean drift <= 1 % of height at every frame: worst {_pct(worst_drift)} -> "
+         f"**{'PASS' if worst_drift <= 0.01 else 'FAIL'}**",
+         f"- silhouette IoU >= 0.95 in every camera at every frame: min {min_iou:.4f} -> "
+         f"**{'PASS' if min_iou >= 0.95 else 'FAIL'}**",
+         f"- zero self-intersecting face pairs at every frame: max {si} -> **{'PASS' if si == 0 else 'FAIL'}**",
+         f"- every frame tracked: {s.get('frames_done', len(fr))} of {s.get('frames_asked', len(fr))}"
+         + ("" if done or not isinstance(s.get("error"), str) else f" (stopped: {s.get('error')})") + f" -> **{'PASS' if done else 'FAIL'}**"]
+    return L
+
+
+def legs_table(legs: dict, height: float) -> list[str]:
+    L = [f"Below z = {legs['z_cut']:.3f} (just under the pelvis): the ground truth's leg gap, the "
+         "number of connected pieces of the per-frame hull there, and the tracked mesh's pieces and "
+         "the gap between its left- and right-leg vertices (labelled at frame 0 through the binding).",
+         "", "| frame | GT gap | hull pieces | tracked pieces | tracked gap |", "|---|---|---|---|---|"]
+    for r in legs["frames"]:
+        L.append(f"| {r['frame']} | {_pct(r['gt_gap'])} | {r['hull_components']} | "
+                 f"{r.get('track_components', 'n/a')} | {_pct(r.get('track_gap'))} |")
+    fused = [r["frame"] for r in legs["frames"] if r["hull_components"] < 2]
+    apart = [r["frame"] for r in legs["frames"] if r["hull_components"] < 2 and
+             r.get("track_components", 0) >= 2 and (r.get("track_gap") or 0) > 0]
+    L += ["", f"The per-frame hull fuses the legs (one piece) at frames {fused or 'none'}; at "
+          f"{len(apart)} of those {len(fused)} frames the tracked mesh keeps them as two pieces "
+          "with a positive gap."]
+    return L
+
+
+def ablation_table(ab: dict) -> list[str]:
+    L = ["| variant | drift mean | drift max | IoU min | silhouette error (1 - IoU) | texture error (MSE, 256 levels) | self-int. | frames done |",
+         "|---|---|---|---|---|---|---|---|"]
+    for name, s in ab["variants"].items():
+        L.append(f"| {name} | {_pct(s.get('drift_mean_mean'))} | {_pct(s.get('drift_max_worst'))} | "
+                 f"{_num(s.get('iou_min'), '{:.4f}')} | {_pct(s.get('silhouette_error'), 3)} | "
+                 f"{_num(s.get('texture_error'), '{:.2f}')} | {_num(s.get('self_intersections_max'))} | "
+                 f"{s.get('frames_done')}" + (" (stopped)" if isinstance(s.get("error"), str) else "") + " |")
+    return L
+
+
+def paper_claims(ab: dict) -> list[str]:
+    """Which of the paper's Sec. 3.1 ablation claims this run reproduces."""
+    v = ab["variants"]
+    full = v.get("full model", {})
+
+    def cmp(name, key, what):
+        if name not in v or not np.isfinite(v[name].get(key, np.nan)) or not np.isfinite(full.get(key, np.nan)):
+            return f"- {what}: not measured"
+        a, b = v[name][key], full[key]
+        return (f"- {what}: {b:.4g} (full) vs {a:.4g} ({name}) -> "
+                f"**{'reproduces' if a > b else 'does not reproduce'}**")
+
+    return [cmp("alpha = 0", "texture_error", "texture error rises with alpha = 0"),
+            cmp("beta = 0", "silhouette_error", "silhouette error rises with beta = 0"),
+            cmp("Eq. (14) off", "texture_error",
+                f"texture MSE lower with (14) than without (paper: {PAPER['texture_error_on']} vs "
+                f"{PAPER['texture_error_off']})")]
+
+
+def build_report(results: dict) -> str:
+    """BENCHMARKS.md from a results dict (as written to results.json); pure, no I/O."""
+    m = results.get("machine", {})
+    L = ["# Benchmarks", "",
+         "Generated by `tools/bench.py` (`./emc bench`) from `docs/benchmarks/results.json`; every "
+         "number below comes from that run. Regenerate with the command given under each table.", "",
+         "## Machine", "",
+         f"- host `{m.get('hostname')}`, CPU {m.get('cpu')}, {m.get('cores')} logical cores, load "
+         f"average at start {m.get('load_average')} (the cores are shared with other jobs, so times "
+         "are pessimistic)",
+         f"- Python {m.get('python')}, numpy {m.get('numpy')}, {m.get('platform')}",
+         f"- started {m.get('date')}; whole bench run: {_num(results.get('seconds'), '{:.0f}')} s",
+         f"- command: `{results.get('command')}`", "",
+         "Drift is the distance of a tracked vertex from the ground-truth surface point it was tied to "
+         "at the first frame; *surface to GT* is the mean distance from the mesh's surface to the "
+         "ground truth, *from visible GT* the mean distance from the ground-truth surface that some "
+         "camera sees to the mesh (the ground truth has interior surface where its tubes "
+         "interpenetrate, which is left out of that side); all / the subject's height. IoU is per "
+         "camera with pixel coverage. Per-stage times are medians over the tracked frames.", ""]
+    for name, cap in results.get("captures", {}).items():
+        L += [f"## Capture `{name}`", "",
+              f"{cap['cameras']} cameras at {cap['resolution'][0]}x{cap['resolution'][1]}, frames "
+              f"{cap['frames'][0]}-{cap['frames'][-1]} ({len(cap['frames'])}), subject height "
+              f"{cap['height']:.3f}, ground truth {cap['gt_vertices']} vertices; ground-truth motion per "
+              f"frame: mean {_pct(cap['gt_motion']['mean'])}, max {_pct(cap['gt_motion']['max'])} of the "
+              f"height. Tracker mesh: {cap['methods']['tracker']['summary'].get('vertices')} vertices.",
+              "", f"Reproduce: `{cap.get('command', results.get('command'))}`", ""]
+        L += method_table(cap) + [""]
+        s = cap["methods"]["tracker"]["summary"]
+        L += ["Issue 4 acceptance on this capture:", ""] + acceptance(cap) + [""]
+        L += [f"Tracker: texture error {_num(s.get('texture_error'), '{:.2f}')}"
+              + (f" (non-rigid ICP: {_num(cap['methods']['nricp']['summary'].get('texture_error'), '{:.2f}')})"
+                 if "nricp" in cap["methods"] else "")
+              + f"; initial mesh {_num(s.get('initial_seconds'), '{:.1f}')} s; "
+              f"{_num(s.get('seconds_per_frame_median'), '{:.2f}')} s per tracked frame (median); "
+              f"peak memory of the bench process so far {_num(s.get('peak_memory_mb'), '{:.0f}')} MiB.", ""]
+        stages = s.get("stage_seconds_median", {})
+        if stages:
+            L += ["| stage | median s / frame |", "|---|---|"]
+            L += [f"| {k} | {v:.3f} |" for k, v in sorted(stages.items(), key=lambda kv: -kv[1])]
+            L += [""]
+        L += ["Per frame (tracker):", ""] + frame_table(cap) + [""]
+        L += [f"![drift]({'docs/benchmarks/' + name + '_drift.png'}) "
+              f"![iou]({'docs/benchmarks/' + name + '_iou.png'})", ""]
+        if "legs" in cap:
+            L += ["### Legs that cross and touch", ""] + legs_table(cap["legs"], cap["height"]) + [""]
+    ab = results.get("ablations")
+    if ab:
+        L += [f"## Ablations (capture `{ab['capture']}`, frames {ab['frames'][0]}-{ab['frames'][-1]})", "",
+              "Each variant starts from the same frame-0 mesh; drift, IoU and silhouette error over the "
+              "tracked frames; texture error is the paper's (the mesh at t+1 textured with the images "
+              "of t, compared with the images of t+1; mean squared error per pixel and channel on 256 "
+              "levels), averaged over the frame pairs.", "",
+              f"Reproduce: `{ab.get('command', results.get('command'))}`", ""]
+        L += ablation_table(ab) + ["", "The paper's claims (Sec. 3.1):", ""] + paper_claims(ab) + [""]
+        L += [f"![ablations](docs/benchmarks/ablations_drift.png)", ""]
+    i3 = results.get("issue3")
+    if i3:
+        L += ["## Issue 3 checks (visual hull, initial mesh)", "",
+              f"Reproduce: `{i3.get('command', results.get('command'))}`", ""]
+        if "sample_frame0" in i3:
+            L += ["Sample, frame 0 (two-sided surface distance of `core.metrics.surface_distance`, and the "
+                  "same with only the visible ground truth; E_e of Eq. (3) summed over the vertices, at "
+                  "the frame's own images, no reference texture):", "",
+                  "| mesh | vertices | two-sided distance | (mesh->GT, GT->mesh) | two-sided, visible GT | E_e summed | E_e mean |",
+                  "|---|---|---|---|---|---|---|"]
+            for k, r in i3["sample_frame0"].items():
+                L.append(f"| {k} | {r['vertices']} | {_pct(r['sd'], 3)} | {_pct(r['sd_ab'], 3)}, "
+                         f"{_pct(r['sd_ba'], 3)} | {_pct(r['sd_visible'], 3)} | {r['E_e_sum']:.1f} | {r['E_e_mean']:.4f} |")
+            r0, r1 = i3["sample_frame0"]["raw visual hull"], i3["sample_frame0"]["frame-0 mesh"]
+            L += ["", f"- frame-0 mesh two-sided distance < 0.5 % of height: {_pct(r1['sd'], 3)} -> "
+                  f"**{'PASS' if r1['sd'] < 0.005 else 'FAIL'}**",
+                  f"- its summed E_e lower than the raw hull's: {r1['E_e_sum']:.1f} vs {r0['E_e_sum']:.1f} "
+                  f"-> **{'PASS' if r1['E_e_sum'] < r0['E_e_sum'] else 'FAIL'}** (per vertex: "
+                  f"{r1['E_e_mean']:.4f} vs {r0['E_e_mean']:.4f}; the meshes have different vertex "
+                  "counts)", ""]
+        if "speed" in i3:
+            sp = i3["speed"]
+            L += [f"dome-lkB ({sp['cameras']} cameras {sp['resolution'][0]}x{sp['resolution'][1]}), "
+                  "median of the runs listed:", "",
+                  f"- visual hull (carve + mesh) at 1 % of the height per voxel: {sp['hull_1pct_seconds']:.2f} s "
+                  f"(runs {', '.join(f'{t:.2f}' for t in sp['hull_runs'])}) -> "
+                  f"**{'PASS' if sp['hull_1pct_seconds'] < 2 else 'FAIL'}** (< 2 s)",
+                  f"- visual hull + remesh + initial mesh at {sp['initial_vertices']} vertices: "
+                  f"{sp['hull_initial_seconds']:.1f} s (runs {', '.join(f'{t:.1f}' for t in sp['hull_initial_runs'])}) -> "
+                  f"**{'PASS' if sp['hull_initial_seconds'] < 10 else 'FAIL'}** (< 10 s)", ""]
+        if "check_visual_hull" in i3:
+            L += ["`tools/check_visual_hull.py` output:", "", "```", i3["check_visual_hull"]["output"].rstrip(),
+                  "```", ""]
+    sp = results.get("speed")
+    if sp:
+        L += ["## Speed (scale capture: ~35,000 vertices, 15 cameras at 1024x768)", ""]
+        if "skipped" in sp:
+            L += [f"Skipped: {sp['skipped']}", ""]
+        else:
+            L += [f"{sp['vertices']} vertices, {sp['cameras']} cameras at {sp['resolution'][0]}x"
+                  f"{sp['resolution'][1]}, {sp['frames']} frames: initial mesh {sp['initial_seconds']:.1f} s, "
+                  f"**{sp['seconds_per_frame_median']:.1f} s per frame** (median over the tracked frames; "
+                  f"target <= 10 s), peak memory {sp['peak_memory_mb']:.0f} MiB (target < 4096).", "",
+                  "| stage | median s / frame |", "|---|---|"]
+            L += [f"| {k} | {v:.3f} |" for k, v in sorted(sp["stage_seconds_median"].items(), key=lambda kv: -kv[1])]
+            L += [""]
+    return "\n".join(L) + "\n"
+
+
+def write_plots(results: dict, out_dir) -> list:
+    """PNG plots of drift and minimum IoU against frame, one curve per method (Agg backend)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, cap in results.get("captures", {}).items():
+        for key, label, fname in (("drift_mean", "mean drift / height (%)", "drift"),
+                                  ("iou_min", "min silhouette IoU over cameras", "iou")):
+            fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+            for meth, title in METHOD_TITLES.items():
+                if meth not in cap["methods"]:
+                    continue
+                fr = [d for d in cap["methods"][meth]["frames"] if key in d]
+                if not fr:
+                    continue
+                y = np.array([d[key] for d in fr]) * (100 if key == "drift_mean" else 1)
+                ax.plot([d["frame"] for d in fr], y, marker="o", ms=3, label=title)
+            if key == "drift_mean":
+                ax.axhline(1.0, color="k", ls=":", lw=0.8, label="1 % target")
+            else:
+                ax.axhline(0.95, color="k", ls=":", lw=0.8, label="0.95 target")
+            ax.set_xlabel("frame")
+            ax.set_ylabel(label)
+            ax.set_title(f"{name}: {label}")
+            ax.legend(fontsize=7)
+            fig.tight_layout()
+            p = out_dir / f"{name}_{fname}.png"
+            fig.savefig(p)
+            plt.close(fig)
+            paths.append(p)
+    ab = results.get("ablations")
+    if ab:
+        fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+        for vname, s in ab["variants"].items():
+            y = np.array(s["drift_per_frame"]) * 100
+            ax.plot(ab["frames"][: len(y)], y, marker="o", ms=3, label=vname)
+        ax.set_xlabel("frame")
+        ax.set_ylabel("mean drift / height (%)")
+        ax.set_title(f"ablations on {ab['capture']}")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = out_dir / "ablations_drift.png"
+        fig.savefig(p)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    return x
+
+
+def _denull(x):
+    """JSON null -> NaN (the report treats both as 'n/a')."""
+    if isinstance(x, dict):
+        return {k: _denull(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_denull(v) for v in x]
+    return float("nan") if x is None else x
+
+
+# ============================================================================================
+# command line
+# ============================================================================================
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="./emc bench", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--captures", help=f"comma-separated presets (default {','.join(DEFAULT_CAPTURES)})")
+    ap.add_argument("--full", action="store_true", help="full-size captures (rendered on demand into the cache)")
+    ap.add_argument("--vertices", type=int, default=3000, help="tracker mesh vertices (default 3000)")
+    ap.add_argument("--frames", type=int, help="only the first N frames of each capture")
+    ap.add_argument("--ablation-capture", default="kimono")
+    ap.add_argument("--ablation-frames", type=int, default=5, help="frames per ablation run (default 5)")
+    ap.add_argument("--nricp-iterations", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=3, help="repeats of the cheap timings (median)")
+    ap.add_argument("--repeat-heavy", type=int, default=2, help="repeats of the hull + initial mesh timing")
+    ap.add_argument("--speed-vertices", type=int, default=35000)
+    ap.add_argument("--speed-frames", type=int, default=4)
+    ap.add_argument("--skip-nricp", action="store_true")
+    ap.add_argument("--skip-ablations", action="store_true")
+    ap.add_argument("--skip-issue3", action="store_true")
+    ap.add_argument("--skip-dome-check", action="store_true", help="skip tools/check_visual_hull.py")
+    ap.add_argument("--skip-speed", action="store_true")
+    ap.add_argument("--fresh", action="store_true", help="drop sections kept from an earlier results.json")
+    ap.add_argument("--out-dir", default=str(OUT_DIR))
+    ap.add_argument("--report", default=str(REPORT))
+    ap.add_argument("--speed-worker", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    load_package()
+    if args.speed_worker:
+        print(json.dumps(_jsonable(speed_worker(args.speed_worker, args.speed_vertices, args.speed_frames))))
+        return 0
+    from elastic_mesh_capture.core.tracker import TrackerSettings
+
+    command = " ".join(["./emc bench", *(sys.argv[1:] if argv is None else argv)])
+    t_all = time.perf_counter()
+    machine = machine_info()
+    out_dir = Path(args.out_dir)
+    res_file = out_dir / "results.json"
+    results = {}
+    if res_file.exists() and not args.fresh:
+        results = _denull(json.loads(res_file.read_text()))
+    results.update(machine=machine, command=command)
+    results.setdefault("captures", {})
+    settings = TrackerSettings(vertices=args.vertices)
+    names = args.captures.split(",") if args.captures else list(DEFAULT_CAPTURES)
+    sys.path.insert(0, str(ROOT / "samples"))
+    from render_capture import ensure_capture
+
+    runs = {}
+    for name in names:
+        folder = ensure_capture(name, "full") if args.full else ROOT / "samples" / name
+        data = CaptureData(folder, name + ("-full" if args.full else ""))
+        cap, run = bench_capture(data, settings, args)
+        V = np.stack([data.gt(f) for f in cap["frames"]])
+        cap["gt_motion_per_frame"] = [None] + list(
+            (np.linalg.norm(np.diff(V, axis=0), axis=2).mean(axis=1) / data.height).tolist())
+        cap["command"] = command
+        results["captures"][data.name] = cap
+        runs[name] = (data, run)
+        _save(results, res_file)
+    if not args.skip_ablations and args.ablation_capture in runs:
+        data, run = runs[args.ablation_capture]
+        ab = bench_ablations(data, run, settings, args)
+        ab["command"] = command
+        results["ablations"] = ab
+        _save(results, res_file)
+    if not args.skip_issue3:
+        sample = runs.get("sample")
+        i3 = bench_issue3(sample[0] if sample else None, sample[1] if sample else None, settings, args)
+        i3["command"] = command
+        results["issue3"] = i3
+        _save(results, res_file)
+    if not args.skip_speed:
+        results["speed"] = bench_speed(args, settings)
+        results["speed"]["command"] = command
+    results["seconds"] = time.perf_counter() - t_all
+    _save(results, res_file)
+    results = _denull(json.loads(res_file.read_text()))
+    write_plots(results, out_dir)
+    Path(args.report).write_text(build_report(results))
+    print(f"bench done in {results['seconds']:.0f} s; wrote {args.report} and {out_dir}/")
+    return 0
+
+
+def _save(results, path):
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(_jsonable(results), indent=1))
+    tmp.replace(path)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
