@@ -70,6 +70,19 @@ def preset(name: str, sizes=("small", "full")):
     return deco
 
 
+# -- timing -------------------------------------------------------------------------------------
+FPS = 25.0
+"""Frame rate the captures are sampled at: the paper's 25 fps. A performer moves about 1-2 % of
+their height per frame at that rate, so the presets advance their animation cycles by a small
+step per frame (below) instead of playing a whole cycle in the few frames a capture holds."""
+SAMPLE_DTAU = 1.0 / 36
+"""Fraction of the sample's animation cycle per frame (the cycle lasts 36 frames, 1.44 s)."""
+KIMONO_DTAU = 1.0 / 30
+"""Fraction of the kimono's animation cycle per frame (the cycle lasts 30 frames, 1.2 s)."""
+GLIDE = 0.012
+"""Kimono: the figure glides (slow walk) this far per frame, world units (0.7 % of its height)."""
+
+
 # -- rigs ---------------------------------------------------------------------------------------
 def ring_rig(n: int, size, heights, distance: float, target, focal: float, seed: int,
              aspect_jitter: float = 0.03, pp_jitter: float = 8.0) -> Rig:
@@ -119,8 +132,9 @@ def ring_rig(n: int, size, heights, distance: float, target, focal: float, seed:
 def sample_preset(size: str = "small") -> Spec:
     """A textured capsule 1.5 units tall that sways and bends, with a bulge travelling up it.
 
-    2,690 vertices; 8 cameras at 320x240 in two interleaved rings; 10 frames. The motion is
-    clearly non-rigid (bending over a 5-bone spine, a travelling radial bulge) plus a small
+    2,690 vertices; 8 cameras at 320x240 in two interleaved rings; 10 frames at 25 fps (the
+    first quarter of the animation cycle, see :data:`SAMPLE_DTAU`). The motion is clearly
+    non-rigid (bending over a 5-bone spine, a travelling radial bulge) plus a small
     translation, and the whole surface is richly textured.
     """
     n_along, n_around, height, r0 = 56, 48, 1.5, 0.27
@@ -140,7 +154,7 @@ def sample_preset(size: str = "small") -> Spec:
     frames = np.arange(T)
     Vs = []
     for f in frames:  # over frames
-        tau = f / (T - 1)
+        tau = f * SAMPLE_DTAU
         # travelling bulge: radial scale about the axis
         s0 = 0.2 + 0.6 * tau
         bulge = 1 + 0.35 * np.exp(-((body.s - s0) / 0.09) ** 2)
@@ -160,7 +174,7 @@ def sample_preset(size: str = "small") -> Spec:
                    focal=360.0, seed=7)
     tex = geo.noise_texture(512, seed=3)
     return Spec(rig=rig, faces=body.F, uv=body.UV, vertices=np.stack(Vs), frames=frames,
-                texture=tex, height=height, fps=12.0, samples=32, part=body.part,
+                texture=tex, height=height, fps=FPS, samples=32, part=body.part,
                 part_names=["body"], notes=sample_preset.__doc__)
 
 
@@ -187,7 +201,7 @@ def _rotate_z(V, angle):
 KIMONO_PARTS = ["kimono", "sleeve", "skin"]
 
 
-def kimono_subject(density: float = 1.0, T: int = 10):
+def kimono_subject(density: float = 1.0, T: int = 10, dtau: float | None = None):
     """A kimono figure 1.72 units tall: wide sleeves and a hem that sway, rigid arms.
 
     Parts (``part`` labels): 0 kimono body (torso and skirt, richly textured), 1 sleeves (rich
@@ -203,11 +217,15 @@ def kimono_subject(density: float = 1.0, T: int = 10):
         Mesh resolution multiplier (1 gives ~6,700 vertices; vertex count grows as density^2).
     T : int
         Number of frames.
+    dtau : float, optional
+        Fraction of the animation cycle per frame (default :data:`KIMONO_DTAU`, the 25 fps
+        rate); ``1 / (T - 1)`` plays the whole cycle.
 
     Returns
     -------
     mesh : geometry.Tube (rest pose), vertices : (T, n, 3), height : float
     """
+    dtau = KIMONO_DTAU if dtau is None else float(dtau)
     d = float(density)
     na = lambda k: max(4, int(round(k * d)))  # noqa: E731
     zb, zt = 0.02, 1.47
@@ -241,7 +259,7 @@ def kimono_subject(density: float = 1.0, T: int = 10):
     starts = np.cumsum([0] + sizes)
     frames_V = []
     for f in range(T):  # over frames
-        tau = f / max(T - 1, 1)
+        tau = f * dtau
         w2 = 2 * np.pi * tau
         V = V0.copy()
         # hem: travelling wave around the skirt, growing towards the floor
@@ -275,7 +293,7 @@ def kimono_subject(density: float = 1.0, T: int = 10):
         # upper body twists about the vertical axis; the hem follows half-way
         twist = 0.18 * np.sin(w2) * (0.4 + 0.6 * _smoothstep(0.4, 1.1, V0[:, 2]))
         V = _rotate_z(V, twist)
-        V += [0.04 * np.sin(np.pi * tau), -0.03 * tau, 0.0]
+        V += GLIDE * f * np.array([np.cos(0.4), -np.sin(0.4), 0.0])
         frames_V.append(V)
     return mesh, np.stack(frames_V), 1.72
 
@@ -283,26 +301,26 @@ def kimono_subject(density: float = 1.0, T: int = 10):
 @preset("kimono", sizes=("small", "full"))
 def kimono_preset(size: str = "small") -> Spec:
     """Kimono figure: wide sleeves and hem sway non-rigidly, arms move rigidly; rich cloth texture,
-    almost none on skin. small: 8 cams 320x240, 10 frames; full: 12 cams 640x480, 24 frames."""
+    almost none on skin. small: 8 cams 320x240, 10 frames; full: 12 cams 640x480, 12 frames (25 fps)."""
     if size == "small":
         mesh, V, h = kimono_subject(1.0, 10)
         rig = ring_rig(8, (320, 240), heights=(0.6, 1.7), distance=3.4, target=(0.02, -0.01, 0.86),
                        focal=330.0, seed=11)
     else:
-        mesh, V, h = kimono_subject(1.5, 24)
+        mesh, V, h = kimono_subject(1.5, 12)
         rig = ring_rig(12, (640, 480), heights=(0.6, 1.8), distance=3.4, target=(0.02, -0.01, 0.86),
                        focal=660.0, seed=11, pp_jitter=16.0)
     tex = geo.atlas([geo.noise_texture(512, seed=21), geo.noise_texture(512, seed=22, grid=8),
                      geo.flat_texture(512, (0.93, 0.78, 0.66), seed=23)])
     return Spec(rig=rig, faces=mesh.F, uv=mesh.UV, vertices=V, frames=np.arange(len(V)), texture=tex,
-                height=h, fps=24.0 if size == "full" else 12.0, samples=32, part=mesh.part,
+                height=h, fps=FPS, samples=32, part=mesh.part,
                 part_names=KIMONO_PARTS, notes=kimono_subject.__doc__.split("\n\n")[1])
 
 
 CROSSING_PARTS = ["pelvis", "left_leg", "right_leg"]
 
 
-def crossing_subject(density: float = 1.0, T: int = 10):
+def crossing_subject(density: float = 1.0, T: int = 16):
     """Hips and two legs 1.15 units tall; the left leg swings across the front of the right one
     and touches it, so the silhouettes merge (the apparent topology changes).
 
@@ -329,7 +347,9 @@ def crossing_subject(density: float = 1.0, T: int = 10):
     Vs = []
     for f in range(T):  # over frames
         tau = f / max(T - 1, 1)
-        s = _smoothstep(0, 1, tau)
+        # half linear, half eased: the foot's peak speed is 1.25x its mean (smoothstep alone:
+        # 1.5x), so at 16 frames no vertex moves more than ~4 % of the height per frame
+        s = 0.5 * tau + 0.5 * _smoothstep(0, 1, tau)
         feet = {1: np.array([0.24 - 0.52 * s, -0.15 * s, 0.02]),
                 2: np.array([-0.2 + 0.07 * s, 0.1 * s, 0.02])}
         V = mesh.V.copy()
@@ -343,7 +363,8 @@ def crossing_subject(density: float = 1.0, T: int = 10):
             V[sl[k]] = (mesh.V[sl[k]] - hips[k]) @ R.T + hips[k]
         # the pelvis tilts with the stance
         V[:n0] = _rotate_z(mesh.V[:n0], 0.15 * s)
-        V += [0.0, 0.0, 0.0]
+        # the whole figure drifts sideways a little (a performer never stands still)
+        V += [0.0, 0.1 * tau, 0.0]
         Vs.append(V)
     return mesh, np.stack(Vs), 1.15
 
@@ -351,33 +372,34 @@ def crossing_subject(density: float = 1.0, T: int = 10):
 @preset("crossing", sizes=("small", "full"))
 def crossing_preset(size: str = "small") -> Spec:
     """Two legs cross and touch (apparent topology change); poor texture on the legs.
-    small: 8 cams 320x240, 10 frames; full: 12 cams 640x480, 24 frames."""
+    small: 8 cams 320x240, 16 frames; full: 12 cams 640x480, 16 frames (25 fps; the legs touch
+    at the last frame)."""
     if size == "small":
-        mesh, V, h = crossing_subject(1.0, 10)
+        mesh, V, h = crossing_subject(1.0, 16)
         rig = ring_rig(8, (320, 240), heights=(0.35, 1.5), distance=2.6, target=(0.0, 0.0, 0.58),
                        focal=330.0, seed=13)
     else:
-        mesh, V, h = crossing_subject(1.5, 24)
+        mesh, V, h = crossing_subject(1.5, 16)
         rig = ring_rig(12, (640, 480), heights=(0.35, 1.5), distance=2.6, target=(0.0, 0.0, 0.58),
                        focal=660.0, seed=13, pp_jitter=16.0)
     tex = geo.atlas([geo.noise_texture(512, seed=31),
                      geo.flat_texture(512, (0.35, 0.45, 0.75), seed=32),
                      geo.flat_texture(512, (0.75, 0.42, 0.3), seed=33)])
     return Spec(rig=rig, faces=mesh.F, uv=mesh.UV, vertices=V, frames=np.arange(len(V)), texture=tex,
-                height=h, fps=24.0 if size == "full" else 12.0, samples=32, part=mesh.part,
+                height=h, fps=FPS, samples=32, part=mesh.part,
                 part_names=CROSSING_PARTS, notes=crossing_subject.__doc__.split("\n\n")[0])
 
 
 @preset("scale", sizes=("full",))
 def scale_preset(size: str = "full") -> Spec:
     """Speed benchmark: the kimono figure meshed at ~35,000 vertices, 15 cameras at 1024x768,
-    10 frames (full only; rendered on demand, about an hour on 2 cores)."""
-    mesh, V, h = kimono_subject(2.32, 10)
+    6 frames (full only; rendered on demand, about an hour on 2 cores)."""
+    mesh, V, h = kimono_subject(2.32, 6)
     rig = ring_rig(15, (1024, 768), heights=(0.6, 1.8), distance=3.4, target=(0.02, -0.01, 0.86),
                    focal=1050.0, seed=17, pp_jitter=24.0)
     tex = geo.atlas([geo.noise_texture(1024, seed=21, scales=(48.0, 12.0), grid=32),
                      geo.noise_texture(1024, seed=22, scales=(48.0, 12.0), grid=16),
                      geo.flat_texture(1024, (0.93, 0.78, 0.66), seed=23)])
     return Spec(rig=rig, faces=mesh.F, uv=mesh.UV, vertices=V, frames=np.arange(len(V)), texture=tex,
-                height=h, fps=24.0, samples=24, part=mesh.part, part_names=KIMONO_PARTS,
+                height=h, fps=FPS, samples=24, part=mesh.part, part_names=KIMONO_PARTS,
                 notes="kimono subject at scale: " + kimono_subject.__doc__.split("\n\n")[1])
