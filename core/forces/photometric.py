@@ -54,6 +54,8 @@ __all__ = ["TextureStats", "tangent_frames", "patch_offsets", "sample_patches",
            "reference_textures", "photometric_energy", "photometric_force"]
 
 _EPS = 0.02
+#: how :func:`photometric_force` differentiates E_e when not told: "analytic" or "fd"
+DEFAULT_GRADIENT = "analytic"
 _COLS = 4096          # cv2.remap map width (maps must stay below 32767 in each dimension)
 
 
@@ -228,6 +230,161 @@ def _accumulate(V, normals, views, visible, spacing, size, offsets, normalize, m
     return [TextureStats(count, S[j], Q[j]) for j in range(m)]
 
 
+# -- analytic gradient -----------------------------------------------------------------------
+def _rgb_derivatives(view: View) -> np.ndarray:
+    """(H, W, 9) float32: RGB, then d/dx and d/dy of each channel (Sobel / 8, per pixel);
+    cached on the view (one ``cv2.remap`` then samples values and gradients together)."""
+    import cv2
+
+    def f():
+        im = view.image
+        gx = cv2.Sobel(im, cv2.CV_32F, 1, 0, ksize=3) * np.float32(1.0 / 8.0)
+        gy = cv2.Sobel(im, cv2.CV_32F, 0, 1, ksize=3) * np.float32(1.0 / 8.0)
+        return np.ascontiguousarray(np.concatenate([im, gx, gy], axis=2))
+    return view._cached("photometric_rgb_derivatives", f)
+
+
+def projection_jacobian(camera, X):
+    """Pixel coordinates (k, 2) of world points ``X`` (k, 3) and their Jacobian
+    ``d uv / d X`` (k, 2, 3), distortion included (its 2x2 Jacobian by forward differences in
+    normalised coordinates, step 1e-7)."""
+    R, t = camera.R, camera.t
+    Xc = X @ R.T + t
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = Xc[:, 0] / z, Xc[:, 1] / z
+        iz = 1.0 / z
+    k = len(X)
+    # d(x, y) / d Xc
+    Jn = np.zeros((k, 2, 3))
+    Jn[:, 0, 0] = iz
+    Jn[:, 0, 2] = -x * iz
+    Jn[:, 1, 1] = iz
+    Jn[:, 1, 2] = -y * iz
+    if camera.has_distortion:
+        eps = 1e-7
+        xd, yd = _distort(x, y, camera.dist)
+        xa, ya = _distort(x + eps, y, camera.dist)
+        xb, yb = _distort(x, y + eps, camera.dist)
+        D = np.empty((k, 2, 2))
+        D[:, 0, 0], D[:, 1, 0] = (xa - xd) / eps, (ya - yd) / eps
+        D[:, 0, 1], D[:, 1, 1] = (xb - xd) / eps, (yb - yd) / eps
+        Jn = D @ Jn
+        x, y = xd, yd
+    K = camera.K
+    Kp = np.array([[K[0, 0], K[0, 1]], [0.0, K[1, 1]]])
+    uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=1)
+    J = np.einsum("ab,kbc,cd->kad", Kp, Jn, R)
+    return uv, J
+
+
+def _patch_values_and_jacobian(V, normals, view: View, idx, spacing, size, normalize):
+    """Patches of vertices ``idx`` in one view and their derivative with respect to a
+    translation of the vertex (the whole patch moving with it, as in the finite differences).
+
+    The patch samples are placed by the first-order expansion of the projection about the
+    vertex, ``uv_i = uv(q) + J (a_i t1 + b_i t2)`` (the patch spans one mean edge, a few
+    pixels; the second-order term is below 0.01 px, measured by tools/bench_speed.py), and
+    the same ``J`` maps every sample's translation to pixels, so
+    ``dp/dq = M J`` with ``M = dp/d(uv)`` (D, 2) from the image derivatives.
+
+    Returns
+    -------
+    p : (k, D) float32
+        Texture vectors (normalised as ``normalize``), ``D = 3 size^2``.
+    M : (k, D, 2) float32
+        ``d p / d uv`` (a translation of the whole patch in the image).
+    J : (k, 2, 3) float64
+        ``d uv / d q`` at the vertex.
+    ok : (k,) bool
+        Vertex in front of the camera and every sample inside the image.
+    """
+    cam = view.camera
+    q = np.asarray(V, np.float64)[idx]
+    n = np.asarray(normals, np.float64)[idx]
+    t1, t2 = tangent_frames(n)
+    g = patch_offsets(size) * float(spacing)                          # (s, 2)
+    uv0, J = projection_jacobian(cam, q)                              # (k, 2), (k, 2, 3)
+    Jt1 = np.einsum("kab,kb->ka", J, t1)
+    Jt2 = np.einsum("kab,kb->ka", J, t2)
+    uv = uv0[:, None, :] + g[None, :, 0, None] * Jt1[:, None, :] + g[None, :, 1, None] * Jt2[:, None, :]
+    k, s = len(idx), len(g)
+    u = uv[..., 0].ravel().astype(np.float32)
+    v = uv[..., 1].ravel().astype(np.float32)
+    H, W = view.mask.shape
+    front = cam.depth(q) > 1e-9
+    with np.errstate(invalid="ignore"):
+        inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    inside &= np.repeat(front, s)
+    u[~inside] = -10.0
+    v[~inside] = -10.0
+    ok = inside.reshape(k, s).all(1)
+    val = _remap(_rgb_derivatives(view), u, v).reshape(k, s, 9)
+    x = val[..., :3]                                                  # (k, s, 3)
+    G = np.stack([val[..., 3:6], val[..., 6:9]], axis=-1)             # (k, s, 3, 2) d x / d uv
+    if normalize == "zncc":
+        c = x - x.mean(axis=1, keepdims=True)
+        dc = G - G.mean(axis=1, keepdims=True)
+        r = np.sqrt(np.mean(c * c, axis=(1, 2)) + np.float32(_EPS ** 2))   # (k,)
+        p = (c / r[:, None, None]).reshape(k, 3 * s)
+        dc = dc.reshape(k, 3 * s, 2)
+        # d r = mean(p . dc); d p = (dc - p d r) / r
+        dr = np.einsum("kd,kda->ka", p, dc) / np.float32(3 * s)
+        M = (dc - p[:, :, None] * dr[:, None, :]) / r[:, None, None]
+    else:
+        p, M = x.reshape(k, 3 * s), G.reshape(k, 3 * s, 2)
+    return p, M, J, ok
+
+
+def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min_cos, reference):
+    """E_e (n,) and grad E_e (n, 3) with image derivatives (see :func:`photometric_force`).
+
+    ``grad E = 2/N sum_{c in C_v} J_c^T M_c^T (p_c - pbar)`` (the C_v0 textures are fixed).
+    Two passes over the cameras: the first samples the patches and accumulates the sums of
+    Eq. (3), the second contracts with ``p_c - pbar`` (per pair: D x 2 values kept, float32).
+    """
+    V = np.asarray(V, np.float64)
+    visible = np.asarray(visible, bool)
+    if visible.shape != (len(V), len(views)):
+        raise ForceInputError(f"visibility has shape {visible.shape}, expected "
+                              f"({len(V)}, {len(views)}) (vertices x views)")
+    n, D = len(V), 3 * size * size
+    count = np.zeros(n)
+    S = np.zeros((n, D))
+    Q = np.zeros(n)
+    normals = np.asarray(normals, np.float64)
+    kept = []
+    for c, view in enumerate(views):
+        idx = np.flatnonzero(visible[:, c])
+        if min_cos is not None and len(idx):
+            to_cam = view.camera.center - V[idx]
+            cos = np.einsum("ij,ij->i", normals[idx], to_cam) / np.linalg.norm(to_cam, axis=1)
+            idx = idx[cos >= min_cos]
+        if len(idx) == 0:
+            continue
+        p, M, J, ok = _patch_values_and_jacobian(V, normals, view, idx, spacing, size, normalize)
+        idx, p, M, J = idx[ok], p[ok], M[ok], J[ok]
+        count[idx] += 1
+        S[idx] += p
+        Q[idx] += np.einsum("ij,ij->i", p, p, dtype=np.float64)
+        kept.append((idx, p, M, J))
+    E = TextureStats(count, S, Q).energy(reference)
+    N, St = count, S
+    if reference is not None:
+        N, St = N + reference.count, S + reference.sum
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pbar = (St / N[:, None]).astype(np.float32)
+    grad = np.zeros((n, 3))
+    for idx, p, M, J in kept:
+        w = p - pbar[idx]
+        gu = np.einsum("kd,kda->ka", w, M).astype(np.float64)          # (k, 2)
+        grad[idx] += gu[:, 0, None] * J[:, 0] + gu[:, 1, None] * J[:, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        grad *= (2.0 / N)[:, None]
+    grad[~(N >= 2)] = 0.0
+    return E, grad
+
+
 def reference_textures(V0, normals0, views0: Sequence[View], visible0, edge_length: float,
                        size: int = 3, spacing: float = 0.5, normalize: str = "zncc",
                        min_cos: float | None = 0.3) -> TextureStats:
@@ -251,7 +408,7 @@ def photometric_energy(V, normals, views: Sequence[View], visible, edge_length: 
 def photometric_force(V, normals, views: Sequence[View], visible, edge_length: float,
                       reference: TextureStats | None = None, size: int = 3, spacing: float = 0.5,
                       delta: float = 0.25, normalize: str = "zncc", min_cos: float | None = 0.3,
-                      tangential: bool = True):
+                      tangential: bool = True, gradient: str | None = None):
     """Eq. (2): ``F_e = -grad E_e``, by central differences (see the module docstring).
 
     Parameters
@@ -277,6 +434,11 @@ def photometric_force(V, normals, views: Sequence[View], visible, edge_length: f
         Grazing-view threshold (see the module docstring); None keeps every visible camera.
     tangential : bool
         Also differentiate along the tangent plane when ``reference`` is given.
+    gradient : {"analytic", "fd"}, optional
+        Default :data:`DEFAULT_GRADIENT` (``"analytic"``): the chain rule through the image derivatives, the projection
+        and the normalisation, with one patch sampling per (vertex, camera) pair (see the
+        module docstring); ``"fd"``: central differences with step ``delta`` (three or seven
+        samplings per pair).
 
     Returns
     -------
@@ -285,10 +447,21 @@ def photometric_force(V, normals, views: Sequence[View], visible, edge_length: f
     E : (n,) float64
         E_e at the current positions.
     """
+    gradient = DEFAULT_GRADIENT if gradient is None else gradient
+    if gradient not in ("analytic", "fd"):
+        raise ForceInputError(f"gradient must be 'analytic' or 'fd', got {gradient!r}")
+    if normalize not in ("zncc", "none"):
+        raise ForceInputError(f"normalize must be 'zncc' or 'none', got {normalize!r}")
     h = float(delta) * float(edge_length)
     if not h > 0:
         raise ForceInputError(f"finite-difference step must be > 0 (edge_length {edge_length}, delta {delta})")
     normals = np.asarray(normals, np.float64)
+    if gradient == "analytic":
+        E, grad = _analytic_gradient(V, normals, views, visible, spacing * edge_length, size,
+                                     normalize, min_cos, reference)
+        if not (tangential and reference is not None):
+            grad = np.einsum("ij,ij->i", grad, normals)[:, None] * normals
+        return -grad, E
     axes = [normals]
     if tangential and reference is not None:
         axes += list(tangent_frames(normals))
