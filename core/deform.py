@@ -179,6 +179,7 @@ class ForceModel:
         self.repulse_rings = int(repulse_rings)
         self.scale_free_springs = bool(scale_free_springs)
         self._rings = None
+        self._topology = None
         self.timings: dict[str, list] = {}
         w = self.weights.as_dict()
         if w["drift"] and flow is None:
@@ -224,7 +225,11 @@ class ForceModel:
         vis = visible_vertices(V, self.F, cams, depth_maps=depths, **kw)
         contour = None
         if self.weights.beta:
-            contour = np.stack([contour_generators(V, self.F, c, depth=d, radius=self.contour_radius)
+            if self._topology is None:       # edge_faces of the fixed topology, once per model
+                from .mesh import edge_faces
+                self._topology = edge_faces(self.F)
+            contour = np.stack([contour_generators(V, self.F, c, depth=d, radius=self.contour_radius,
+                                                   topology=self._topology)
                                 for c, d in zip(cams, depths)], axis=1)
         self._time("refresh", t0)
         return MeshState(vis, contour, ~vis.any(axis=1))
