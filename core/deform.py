@@ -215,7 +215,7 @@ class ForceModel:
 
     def refresh(self, V) -> MeshState:
         """Recompute visibility, contour generators and V_empty at positions ``V``."""
-        from .visibility import contour_generators, render_depth, visible_vertices
+        from .visibility import contour_generators, face_planes, render_depth, visible_vertices
 
         t0 = time.perf_counter()
         cams = self.frame.cameras
@@ -228,8 +228,9 @@ class ForceModel:
             if self._topology is None:       # edge_faces of the fixed topology, once per model
                 from .mesh import edge_faces
                 self._topology = edge_faces(self.F)
+            planes = face_planes(V, self.F)
             contour = np.stack([contour_generators(V, self.F, c, depth=d, radius=self.contour_radius,
-                                                   topology=self._topology)
+                                                   topology=self._topology, planes=planes)
                                 for c, d in zip(cams, depths)], axis=1)
         self._time("refresh", t0)
         return MeshState(vis, contour, ~vis.any(axis=1))

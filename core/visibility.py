@@ -36,7 +36,7 @@ from .capture import Camera, project_points
 from .mesh import _as_F, _as_V, edge_faces, edges
 
 __all__ = ["render", "render_depth", "render_face_ids", "mesh_silhouette", "visible_vertices",
-           "contour_generators", "pixel_coordinates", "image_size"]
+           "contour_generators", "face_planes", "pixel_coordinates", "image_size"]
 
 _BUDGET = 1 << 21          # candidate pixels per vectorised batch (memory ~ 40 bytes each)
 
@@ -307,9 +307,19 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
     return out
 
 
+def face_planes(V, F):
+    """Unnormalised face normals (m, 3) and offsets (m,): a face faces a point ``C`` when
+    ``normal . C > offset`` (``offset = normal . a``, ``a`` its first vertex)."""
+    V = _as_V(V)
+    F = _as_F(F, len(V))
+    a = V[F[:, 0]]
+    fn = np.cross(V[F[:, 1]] - a, V[F[:, 2]] - a)
+    return fn, np.einsum("ij,ij->i", fn, a)
+
+
 def contour_generators(V, F, camera: Camera, depth=None, scale: float = 1.0, radius: float = 1.0,
                        require_contour_edge: bool = True, cull_backfaces: bool = False,
-                       topology=None) -> np.ndarray:
+                       topology=None, planes=None) -> np.ndarray:
     """Vertices whose projection lies on the contour of the mesh's own silhouette S_m,c.
 
     The paper's silhouette force acts on "contour generators", vertices whose projection v'
@@ -337,6 +347,9 @@ def contour_generators(V, F, camera: Camera, depth=None, scale: float = 1.0, rad
     topology : tuple, optional
         ``core.mesh.edge_faces(F)``, computed once per mesh by callers that loop over cameras
         or iterations (the topology never changes during tracking).
+    planes : tuple, optional
+        :func:`face_planes` ``(V, F)``: the faces' (unnormalised) normals and plane offsets, shared by
+        the cameras of one mesh state (the facing test is then one product per camera).
 
     Returns
     -------
@@ -354,11 +367,8 @@ def contour_generators(V, F, camera: Camera, depth=None, scale: float = 1.0, rad
     if require_contour_edge:
         E, faces, _, counts = edge_faces(F) if topology is None else topology
         two = counts == 2
-        a = V[F[:, 0]]
-        e1, e2, to_c = V[F[:, 1]] - a, V[F[:, 2]] - a, camera.center - a
-        front = ((e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]) * to_c[:, 0]
-                 + (e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]) * to_c[:, 1]
-                 + (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) * to_c[:, 2]) > 0
+        fn, off = face_planes(V, F) if planes is None else planes
+        front = fn @ camera.center > off
         ce = two.copy()
         ce[two] = front[faces[two, 0]] != front[faces[two, 1]]
         cand = np.zeros(n, dtype=bool)

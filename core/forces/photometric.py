@@ -34,7 +34,26 @@ Choices (the paper leaves them open):
   point wherever the vertex slides, the tangential gradient carries no information, and only
   the normal is used (as in [1]'s search along the normal). Visibility is not recomputed for
   the offsets.
-* **Cost**: E_e is accumulated camera by camera from running sums (``N``, ``sum p``,
+* **Analytic gradient** (``gradient="analytic"``, the default): instead of re-sampling the
+  patch at the offsets, grad E_e is computed by the chain rule. With ``N`` textures and mean
+  ``pbar`` (both including the C_v0 terms, which are fixed),
+  ``grad E_e = 2/N sum_{c in C_v} J_c^T M_c^T (p_c - pbar)``, where ``J_c`` (2 x 3) is the
+  projection's Jacobian at the vertex (distortion included) and ``M_c = dp_c/duv`` (D x 2)
+  the derivative of the normalised patch with respect to a shift of all its samples in the
+  image, from the x/y derivatives of each RGB channel (Sobel / 8, sampled bilinearly with the
+  values in one 9-channel ``cv2.remap``) through the ZNCC normalisation
+  (``dp = (dc - p mean(p . dc)) / rms``). This is the derivative of what the finite
+  differences approximate (a translation of the whole patch with a fixed tangent frame),
+  restricted to the normal without a reference, exactly as they are. Approximations, measured
+  on the synthetic sphere (tests/_sphere_scene.py, tools/bench_speed.py): the patch samples
+  are placed by the first-order expansion of the projection about the vertex
+  (``uv_i = uv(q) + J (a_i t1 + b_i t2)``, second order below 0.05 px for a patch one edge
+  wide), and the derivative is local where the finite difference averages over +- 0.25
+  edges; per-vertex directions agree with the finite differences (median cosine 0.99-1.0;
+  > 0.95 of the vertices within 90 degrees). One patch sampling per (vertex, camera) pair
+  instead of three (normal) or seven (with tangents): 2.4x faster on 41k vertices and 15
+  cameras with tangents. ``gradient="fd"`` keeps the finite differences.
+* **Cost** (finite differences): E_e is accumulated camera by camera from running sums (``N``, ``sum p``,
   ``sum |p|^2``; ``E = mean |p|^2 - |mean p|^2``), so memory is O(n) and one call costs three
   patch samplings per visible (vertex, camera) pair.
 * The textures at ``t`` (``p_{v0,c}`` at the fixed ``q_v0``) are sampled once per frame with
@@ -231,16 +250,37 @@ def _accumulate(V, normals, views, visible, spacing, size, offsets, normalize, m
 
 
 # -- analytic gradient -----------------------------------------------------------------------
-def _rgb_derivatives(view: View) -> np.ndarray:
-    """(H, W, 9) float32: RGB, then d/dx and d/dy of each channel (Sobel / 8, per pixel);
-    cached on the view (one ``cv2.remap`` then samples values and gradients together)."""
+_CROP_MARGIN = 32     # pixels around the silhouette's bounding box kept by _rgb_derivatives
+
+
+def _rgb_derivatives(view: View):
+    """RGB and its x/y derivatives (Sobel / 8, per pixel) as one (h, w, 9) float32 image over
+    the silhouette's bounding box widened by ``_CROP_MARGIN`` pixels, and the crop's origin
+    ``(x0, y0)``; cached on the view, so one ``cv2.remap`` samples values and gradients
+    together. The crop (about a third of a 1024x768 frame on dome-lkB) makes building it
+    ~3x cheaper; samples outside it count as outside the image (see
+    :func:`_patch_values_and_jacobian`)."""
     import cv2
 
     def f():
-        im = view.image
-        gx = cv2.Sobel(im, cv2.CV_32F, 1, 0, ksize=3) * np.float32(1.0 / 8.0)
-        gy = cv2.Sobel(im, cv2.CV_32F, 0, 1, ksize=3) * np.float32(1.0 / 8.0)
-        return np.ascontiguousarray(np.concatenate([im, gx, gy], axis=2))
+        H, W = view.mask.shape
+        ys, xs = np.nonzero(view.mask)
+        if len(xs):
+            x0, x1 = max(0, xs.min() - _CROP_MARGIN), min(W, xs.max() + 1 + _CROP_MARGIN)
+            y0, y1 = max(0, ys.min() - _CROP_MARGIN), min(H, ys.max() + 1 + _CROP_MARGIN)
+        else:
+            x0, x1, y0, y1 = 0, W, 0, H
+        # one pixel more on each side so the Sobel derivatives at the crop's edge are exact
+        px0, py0 = max(0, x0 - 1), max(0, y0 - 1)
+        im = np.ascontiguousarray(view.image[py0:min(H, y1 + 1), px0:min(W, x1 + 1)])
+        gx = cv2.Sobel(im, cv2.CV_32F, 1, 0, ksize=3, scale=1.0 / 8.0, borderType=cv2.BORDER_REPLICATE)
+        gy = cv2.Sobel(im, cv2.CV_32F, 0, 1, ksize=3, scale=1.0 / 8.0, borderType=cv2.BORDER_REPLICATE)
+        sl = (slice(y0 - py0, y0 - py0 + (y1 - y0)), slice(x0 - px0, x0 - px0 + (x1 - x0)))
+        out = np.empty((y1 - y0, x1 - x0, 9), np.float32)
+        out[..., 0:3] = im[sl]
+        out[..., 3:6] = gx[sl]
+        out[..., 6:9] = gy[sl]
+        return out, (x0, y0)
     return view._cached("photometric_rgb_derivatives", f)
 
 
@@ -297,7 +337,9 @@ def _patch_values_and_jacobian(V, normals, view: View, idx, spacing, size, norma
     J : (k, 2, 3) float64
         ``d uv / d q`` at the vertex.
     ok : (k,) bool
-        Vertex in front of the camera and every sample inside the image.
+        Vertex in front of the camera and every sample inside the image, and inside the
+        silhouette's bounding box widened by ``_CROP_MARGIN`` (32) pixels (a patch farther
+        than that from the observed silhouette sees only background).
     """
     cam = view.camera
     q = np.asarray(V, np.float64)[idx]
@@ -311,15 +353,18 @@ def _patch_values_and_jacobian(V, normals, view: View, idx, spacing, size, norma
     k, s = len(idx), len(g)
     u = uv[..., 0].ravel().astype(np.float32)
     v = uv[..., 1].ravel().astype(np.float32)
-    H, W = view.mask.shape
+    img, (x0, y0) = _rgb_derivatives(view)
+    h, w = img.shape[:2]
+    u -= np.float32(x0)
+    v -= np.float32(y0)
     front = cam.depth(q) > 1e-9
     with np.errstate(invalid="ignore"):
-        inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
     inside &= np.repeat(front, s)
     u[~inside] = -10.0
     v[~inside] = -10.0
     ok = inside.reshape(k, s).all(1)
-    val = _remap(_rgb_derivatives(view), u, v).reshape(k, s, 9)
+    val = _remap(img, u, v).reshape(k, s, 9)
     x = val[..., :3]                                                  # (k, s, 3)
     G = np.stack([val[..., 3:6], val[..., 6:9]], axis=-1)             # (k, s, 3, 2) d x / d uv
     if normalize == "zncc":
