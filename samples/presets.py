@@ -209,7 +209,8 @@ def kimono_subject(density: float = 1.0, T: int = 10, dtau: float | None = None)
     bones (upper arm, forearm) with sharp weights, so arm segments move rigidly; a sleeve is a
     wide, flat tube hanging under its arm, skinned to the same bones plus a pendulum-like sway
     that grows with distance from the arm (non-rigid); the hem swings with a travelling wave
-    that grows towards the floor; the upper body twists a little about the vertical.
+    that grows towards the floor; the upper body twists a little about the vertical, and the
+    whole figure glides slowly (:data:`GLIDE` per frame).
 
     Parameters
     ----------

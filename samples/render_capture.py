@@ -239,11 +239,14 @@ def default_out(name: str, size: str) -> Path:
     return CACHE / f"{name}-{size}"
 
 
-def ensure_capture(name: str, size: str = "small", out=None, force: bool = False, log=print) -> Path:
+def ensure_capture(name: str, size: str = "small", out=None, force: bool = False, log=print,
+                   samples: int | None = None, frames: int | None = None) -> Path:
     """The capture folder of preset ``name``, rendering it first if it is missing.
 
     A folder counts as present when its ``render.json`` names the same preset, size and format
-    version. This is what benchmarks call to get full-size captures on demand.
+    version. This is what benchmarks call to get full-size captures on demand. ``samples``
+    (Cycles samples per pixel) and ``frames`` (keep the first N) override the preset's, to
+    render a cheaper capture on a busy machine; ``render.json`` records what was used.
     """
     if name not in PRESETS:
         raise KeyError(f"unknown preset {name!r} (known: {', '.join(sorted(PRESETS))})")
@@ -257,6 +260,10 @@ def ensure_capture(name: str, size: str = "small", out=None, force: bool = False
             return out
     log(f"rendering preset {name!r} ({size}) into {out}")
     spec = PRESETS[name](size)
+    if samples:
+        spec.samples = int(samples)
+    if frames:
+        spec.vertices, spec.frames = spec.vertices[:int(frames)], spec.frames[:int(frames)]
     info = render_spec(spec, out, name=name, size=size, log=log)
     log(f"done: {info['cameras']} cameras x {info['frames']} frames in "
         f"{info['render_seconds']:.1f} s ({info['seconds_per_image']:.2f} s per image)")
@@ -272,6 +279,8 @@ def main(argv=None) -> int:
                     help="small (committed, a few MB) or full (cached outside git)")
     ap.add_argument("--force", action="store_true", help="render even if the folder is up to date")
     ap.add_argument("--list", action="store_true", help="list presets and exit")
+    ap.add_argument("--samples", type=int, help="Cycles samples per pixel (default: the preset's)")
+    ap.add_argument("--frames", type=int, help="render only the first N frames")
     args = ap.parse_args(argv)
     if args.list or not args.preset:
         for k in sorted(PRESETS):
@@ -282,7 +291,8 @@ def main(argv=None) -> int:
         ap.error(f"unknown preset {args.preset!r} (known: {', '.join(sorted(PRESETS))})")
     size = args.size or SIZES[args.preset][0]
     force = args.force or args.out is not None
-    ensure_capture(args.preset, size, out=args.out, force=force)
+    ensure_capture(args.preset, size, out=args.out, force=force, samples=args.samples,
+                   frames=args.frames)
     return 0
 
 

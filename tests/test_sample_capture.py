@@ -138,7 +138,12 @@ def test_topology_fixed_and_motion_non_rigid(gt):
     fwd = {tuple(x) for x in e.tolist()}
     assert len(fwd) == len(e) and all((b, a) in fwd for a, b in fwd)
     disp = np.linalg.norm(V[1:] - V[0], axis=2).max(axis=1)
+    # over the capture some vertex moves > 0.1 h (0.19 h sample, 0.20 h kimono, 0.43 h crossing)
     assert disp.max() > 0.1 * h, "subject should move"
+    # ... at a 25 fps-like rate: a performer moves ~1-2 % of their height per frame
+    step_all = np.linalg.norm(np.diff(V, axis=0), axis=2) / h
+    assert 0.005 < step_all.mean() < 0.025, f"mean motion per frame {step_all.mean():.4f} h"
+    assert step_all.max() < 0.05, f"largest motion per frame {step_all.max():.4f} h"
     res = np.array([kabsch_residual(V[0], V[t]) for t in range(1, len(V))])
     assert res.max() > 0.02 * h, f"motion looks rigid (Kabsch residual {res.max():.4f})"
     # and the motion is smooth: consecutive frames are closer than the first and last
