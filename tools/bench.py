@@ -733,8 +733,10 @@ def build_report(results: dict) -> str:
          f"average at start {m.get('load_average')} (the cores are shared with other jobs, so times "
          "are pessimistic)",
          f"- Python {m.get('python')}, numpy {m.get('numpy')}, {m.get('platform')}",
-         f"- started {m.get('date')}; whole bench run: {_num(results.get('seconds'), '{:.0f}')} s",
-         f"- command: `{results.get('command')}`", "",
+         f"- last invocation started {m.get('date')} and took {_num(results.get('seconds'), '{:.0f}')} s: "
+         f"`{results.get('command')}`",
+         f"- sections in this report (each names the invocation that produced it; `./emc bench` runs "
+         f"them all in one go): {_sections_total(results)}", "",
          "Drift is the distance of a tracked vertex from the ground-truth surface point it was tied to "
          "at the first frame; *surface to GT* is the mean distance from the mesh's surface to the "
          "ground truth, *from visible GT* the mean distance from the ground-truth surface that some "
@@ -748,7 +750,7 @@ def build_report(results: dict) -> str:
               f"{cap['height']:.3f}, ground truth {cap['gt_vertices']} vertices; ground-truth motion per "
               f"frame: mean {_pct(cap['gt_motion']['mean'])}, max {_pct(cap['gt_motion']['max'])} of the "
               f"height. Tracker mesh: {cap['methods']['tracker']['summary'].get('vertices')} vertices.",
-              "", f"Reproduce: `{cap.get('command', results.get('command'))}`", ""]
+              "", _section_run(cap), ""]
         L += method_table(cap) + [""]
         s = cap["methods"]["tracker"]["summary"]
         L += ["Issue 4 acceptance on this capture:", ""] + acceptance(cap) + [""]
@@ -775,13 +777,13 @@ def build_report(results: dict) -> str:
               "tracked frames; texture error is the paper's (the mesh at t+1 textured with the images "
               "of t, compared with the images of t+1; mean squared error per pixel and channel on 256 "
               "levels), averaged over the frame pairs.", "",
-              f"Reproduce: `{ab.get('command', results.get('command'))}`", ""]
+              _section_run(ab), ""]
         L += ablation_table(ab) + ["", "The paper's claims (Sec. 3.1):", ""] + paper_claims(ab) + [""]
         L += [f"![ablations](docs/benchmarks/ablations_drift.png)", ""]
     i3 = results.get("issue3")
     if i3:
         L += ["## Issue 3 checks (visual hull, initial mesh)", "",
-              f"Reproduce: `{i3.get('command', results.get('command'))}`", ""]
+              _section_run(i3), ""]
         if "sample_frame0" in i3:
             L += ["Sample, frame 0 (two-sided surface distance of `core.metrics.surface_distance`, and the "
                   "same with only the visible ground truth; E_e of Eq. (3) summed over the vertices, at "
@@ -813,7 +815,7 @@ def build_report(results: dict) -> str:
                   "```", ""]
     sp = results.get("speed")
     if sp:
-        L += ["## Speed (scale capture: ~35,000 vertices, 15 cameras at 1024x768)", ""]
+        L += ["## Speed (scale capture: ~35,000 vertices, 15 cameras at 1024x768)", "", _section_run(sp), ""]
         if "skipped" in sp:
             L += [f"Skipped: {sp['skipped']}", ""]
         else:
@@ -927,7 +929,9 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-issue3", action="store_true")
     ap.add_argument("--skip-dome-check", action="store_true", help="skip tools/check_visual_hull.py")
     ap.add_argument("--skip-speed", action="store_true")
-    ap.add_argument("--fresh", action="store_true", help="drop sections kept from an earlier results.json")
+    ap.add_argument("--fresh", action="store_true", help="drop sections kept from earlier runs")
+    ap.add_argument("--report-only", action="store_true",
+                    help="rebuild BENCHMARKS.md and the plots from the stored results")
     ap.add_argument("--out-dir", default=str(OUT_DIR))
     ap.add_argument("--report", default=str(REPORT))
     ap.add_argument("--speed-worker", help=argparse.SUPPRESS)
@@ -942,59 +946,125 @@ def main(argv=None) -> int:
     t_all = time.perf_counter()
     machine = machine_info()
     out_dir = Path(args.out_dir)
-    res_file = out_dir / "results.json"
-    results = {}
-    if res_file.exists() and not args.fresh:
-        results = _denull(json.loads(res_file.read_text()))
-    results.update(machine=machine, command=command)
-    results.setdefault("captures", {})
-    settings = TrackerSettings(vertices=args.vertices)
-    names = args.captures.split(",") if args.captures else list(DEFAULT_CAPTURES)
-    sys.path.insert(0, str(ROOT / "samples"))
-    from render_capture import ensure_capture
+    if args.fresh and (out_dir / "sections").exists():
+        for p in (out_dir / "sections").glob("*.json"):
+            p.unlink()
+        (out_dir / "results.json").unlink(missing_ok=True)
+    head = {"machine": machine, "command": command}
+    if args.report_only:
+        results = load_results(out_dir)
+    else:
+        settings = TrackerSettings(vertices=args.vertices)
+        names = args.captures.split(",") if args.captures else list(DEFAULT_CAPTURES)
+        sys.path.insert(0, str(ROOT / "samples"))
+        from render_capture import ensure_capture
 
-    runs = {}
-    for name in names:
-        folder = ensure_capture(name, "full") if args.full else ROOT / "samples" / name
-        data = CaptureData(folder, name + ("-full" if args.full else ""))
-        cap, run = bench_capture(data, settings, args)
-        V = np.stack([data.gt(f) for f in cap["frames"]])
-        cap["gt_motion_per_frame"] = [None] + list(
-            (np.linalg.norm(np.diff(V, axis=0), axis=2).mean(axis=1) / data.height).tolist())
-        cap["command"] = command
-        results["captures"][data.name] = cap
-        runs[name] = (data, run)
-        _save(results, res_file)
-    if not args.skip_ablations and args.ablation_capture in runs:
-        data, run = runs[args.ablation_capture]
-        ab = bench_ablations(data, run, settings, args)
-        ab["command"] = command
-        results["ablations"] = ab
-        _save(results, res_file)
-    if not args.skip_issue3:
-        sample = runs.get("sample")
-        i3 = bench_issue3(sample[0] if sample else None, sample[1] if sample else None, settings, args)
-        i3["command"] = command
-        results["issue3"] = i3
-        _save(results, res_file)
-    if not args.skip_speed:
-        results["speed"] = bench_speed(args, settings)
-        results["speed"]["command"] = command
-    results["seconds"] = time.perf_counter() - t_all
-    _save(results, res_file)
-    results = _denull(json.loads(res_file.read_text()))
+        runs = {}
+        for name in names:
+            folder = ensure_capture(name, "full") if args.full else ROOT / "samples" / name
+            data = CaptureData(folder, name + ("-full" if args.full else ""))
+            cap, run = bench_capture(data, settings, args)
+            V = np.stack([data.gt(f) for f in cap["frames"]])
+            cap["gt_motion_per_frame"] = [None] + list(
+                (np.linalg.norm(np.diff(V, axis=0), axis=2).mean(axis=1) / data.height).tolist())
+            cap["command"] = command
+            cap["run"] = _run_info(cap["seconds"])
+            save_section(out_dir, "captures/" + data.name, cap)
+            runs[name] = (data, run)
+        if not args.skip_ablations and args.ablation_capture in runs:
+            data, run = runs[args.ablation_capture]
+            ab = bench_ablations(data, run, settings, args)
+            ab["command"] = command
+            ab["run"] = _run_info(ab["seconds"])
+            save_section(out_dir, "ablations", ab)
+        if not args.skip_issue3:
+            sample = runs.get("sample")
+            i3 = bench_issue3(sample[0] if sample else None, sample[1] if sample else None, settings, args)
+            i3["command"] = command
+            i3["run"] = _run_info(i3["seconds"])
+            save_section(out_dir, "issue3", i3)
+        if not args.skip_speed:
+            ts = time.perf_counter()
+            sp = bench_speed(args, settings)
+            sp["seconds"] = time.perf_counter() - ts
+            sp["command"] = command
+            sp["run"] = _run_info(sp["seconds"])
+            save_section(out_dir, "speed", sp)
+        head["seconds"] = time.perf_counter() - t_all
+        results = save_section(out_dir, "", {}, head)
     write_plots(results, out_dir)
     Path(args.report).write_text(build_report(results))
+    results.setdefault("seconds", time.perf_counter() - t_all)
     print(f"bench done in {results['seconds']:.0f} s; wrote {args.report} and {out_dir}/")
     return 0
 
 
+def _run_info(seconds) -> dict:
+    """When a section ran, the load average then, and how long it took."""
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        load = None
+    return {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "load_average": load, "seconds": seconds}
+
+
+def _sections_total(results: dict) -> str:
+    secs = [("capture " + k, c) for k, c in results.get("captures", {}).items()]
+    secs += [(k, results[k]) for k in ("ablations", "issue3", "speed") if results.get(k)]
+    parts = [f"{n} {_num((c.get('run') or {}).get('seconds', c.get('seconds')), '{:.0f}')} s" for n, c in secs]
+    tot = sum(float((c.get("run") or {}).get("seconds", c.get("seconds", 0.0)) or 0.0) for _, c in secs
+              if np.isfinite(float((c.get("run") or {}).get("seconds", c.get("seconds", 0.0)) or 0.0)))
+    return ", ".join(parts) + f"; total {tot:.0f} s"
+
+
+def _section_run(sec: dict) -> str:
+    r = sec.get("run") or {}
+    return (f"Ran {r.get('date', '?')} in {_num(r.get('seconds'), '{:.0f}')} s (load average then "
+            f"{r.get('load_average')}); reproduce: `{sec.get('command')}`")
+
+
 def _save(results, path):
+    """Write ``results`` to ``path`` atomically (the report is built from this file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(_jsonable(results), indent=1))
     tmp.replace(path)
+
+
+def save_section(out_dir, key: str, value: dict, extra: dict | None = None) -> dict:
+    """Store one section (``captures/<name>``, ``ablations``, ``issue3``, ``speed``) in
+    ``out_dir/sections/`` and rebuild ``results.json`` from all stored sections, under a file
+    lock, so that bench invocations running side by side (one per capture) do not overwrite
+    each other's sections. Returns the merged results."""
+    import fcntl
+
+    out_dir = Path(out_dir)
+    sec = out_dir / "sections"
+    sec.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if key:
+            _save(value, sec / (key.replace("/", "__") + ".json"))
+        results = load_results(out_dir)
+        results.update(extra or {})
+        _save(results, out_dir / "results.json")
+        return results
+
+
+def load_results(out_dir) -> dict:
+    """results.json, overlaid with every section file in ``out_dir/sections/``."""
+    out_dir = Path(out_dir)
+    f = out_dir / "results.json"
+    results = _denull(json.loads(f.read_text())) if f.exists() else {}
+    results.setdefault("captures", {})
+    for p in sorted((out_dir / "sections").glob("*.json")):
+        v = _denull(json.loads(p.read_text()))
+        if p.stem.startswith("captures__"):
+            results["captures"][p.stem.split("__", 1)[1]] = v
+        else:
+            results[p.stem] = v
+    return results
 
 
 if __name__ == "__main__":
