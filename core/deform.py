@@ -144,6 +144,9 @@ class ForceModel:
         Neighbourhood skipped by F_r.
     photometric_smoothing : int
         Passes of 1-ring averaging applied to F_e (see :meth:`_smooth`); 0 turns it off.
+    drift_dead_zone : float
+        Mean edge lengths around a flow line's end within which F_d is zero
+        (:func:`core.forces.drift.drift_force`).
     scale_free_springs : bool
         Scale the natural lengths to the mesh's current size at every evaluation
         (:func:`core.forces.smoothness.scale_free_rest`; used for frame 0).
@@ -154,7 +157,8 @@ class ForceModel:
                  previous=None, drift_form: str = "end", inertia_form: str = "end",
                  photometric: dict | None = None, visibility: dict | None = None,
                  contour_radius: float = 1.0, repulse_rings: int = 3,
-                 scale_free_springs: bool = False, photometric_smoothing: int = 2):
+                 scale_free_springs: bool = False, photometric_smoothing: int = 2,
+                 drift_dead_zone: float = 0.0):
         self.F = np.asarray(F, np.int32)
         rest_V = np.asarray(rest_V, np.float64)
         self.n = len(rest_V)
@@ -173,6 +177,7 @@ class ForceModel:
         self.inertia_form = inertia_form
         self.photometric_kw = dict(photometric or {})
         self.photometric_smoothing = int(photometric_smoothing)
+        self.drift_dead_zone = float(drift_dead_zone) * self.edge_length
         self._ring_mean = None
         self.visibility_kw = dict(visibility or {})
         self.contour_radius = float(contour_radius)
@@ -262,6 +267,7 @@ class ForceModel:
         if w["drift"]:
             t0 = time.perf_counter()
             out["drift"], extra["drift_lines"] = drift_force(V, self.flow[0], self.flow[1], form=self.drift_form,
+                                                             dead_zone=self.drift_dead_zone,
                                                              flow_lines=self._flow_lines)
             self._time("drift", t0)
         if w["inertia"]:

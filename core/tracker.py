@@ -97,6 +97,12 @@ class TrackerSettings:
     propagation_radius: float = 3.0      # Eq. (14) neighbourhood, mean edge lengths
     iou_supersample: int = 2             # pixel coverage of the diagnostic IoU
     photometric_smoothing: int = 2       # 1-ring averaging passes on F_e (core.deform.ForceModel)
+    # Mean edge lengths around a flow line's end where F_d is zero (core.forces.drift). The
+    # geometric motion flow is uncertain along the surface by about half the motion; with no
+    # dead zone its error is what the mesh drifts by. Measured on the sample (BENCHMARKS.md,
+    # ablation "drift_dead_zone=0"): 1 edge length lets F_e place vertices within that
+    # uncertainty while F_d still guides motions larger than an edge.
+    drift_dead_zone: float = 1.0
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -310,7 +316,8 @@ def track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0
                        current=V_t, previous=state.V_prev, drift_form=settings.drift_form,
                        inertia_form=settings.inertia_form,
                        visibility={"scale": settings.visibility_scale},
-                       photometric_smoothing=settings.photometric_smoothing)
+                       photometric_smoothing=settings.photometric_smoothing,
+                       drift_dead_zone=settings.drift_dead_zone)
     callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
     res = deform(V_t, model, settings.integrator, force_hook=leader, callback=callback)
     stages.update({k: float(v) for k, v in res.timings.items()})

@@ -258,3 +258,18 @@ def test_photometric_rejects_bad_visibility(scene, sphere3):
     V, F = sphere3
     with pytest.raises(ValueError, match="visibility has shape"):
         photometric_force(V, vertex_normals(V, F), scene.views, np.ones((len(V), 3), bool), 0.1)
+
+
+def test_drift_dead_zone_silences_the_flow_near_its_end():
+    from elastic_mesh_capture.core.forces.drift import drift_force
+
+    s = np.zeros((3, 3))
+    e = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])
+    V = np.array([[0.8, 0, 0], [0, 0.3, 0], [0, 0, 0.0]])     # 0.2, 0.7 and 1.0 from their ends
+    lines = np.arange(3)
+    g0, _ = drift_force(V, s, e, lines=lines)
+    g, _ = drift_force(V, s, e, lines=lines, dead_zone=0.5)
+    np.testing.assert_allclose(g[0], 0.0)                        # inside the dead zone
+    # outside it the pull keeps its direction and loses exactly the dead zone's share
+    for i, dist in ((1, 0.7), (2, 1.0)):
+        np.testing.assert_allclose(g[i], g0[i] * (1 - 0.5 / dist), atol=1e-12)

@@ -139,7 +139,8 @@ def nearest_lines(q, starts, ends, spacing: float | None = None, k: int = 8) -> 
 
 
 def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None,
-                lines: np.ndarray | None = None, flow_lines: "FlowLines | None" = None):
+                lines: np.ndarray | None = None, flow_lines: "FlowLines | None" = None,
+                dead_zone: float = 0.0):
     """Eq. (9): ``F_d(v) = grad E_d(q_v)`` on the nearest flow line.
 
     Parameters
@@ -156,6 +157,13 @@ def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None
         Use these line indices instead of searching (e.g. ``arange(n)``: each vertex's own).
     flow_lines : FlowLines, optional
         The same lines with their search tree prebuilt (pass it when iterating).
+    dead_zone : float
+        World units. The motion flow is a geometric registration: it is accurate across the
+        surface but uncertain along it (on the sample captures its end points are off by about
+        half the motion). Within ``dead_zone`` of its target a vertex feels no drift, so the
+        flow guides the large motions while the photometric force places the vertex within the
+        flow's uncertainty; the force is ``g * max(0, 1 - dead_zone / |g / 2|)`` (continuous).
+        0 is the plain potential.
 
     Returns
     -------
@@ -170,6 +178,11 @@ def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None
         lines = (flow_lines or FlowLines(s, e, spacing)).nearest(V)
     lines = np.asarray(lines, np.int64)
     _, g = line_potential(V, s[lines], e[lines], form)
+    if dead_zone > 0:
+        d = 0.5 * np.linalg.norm(g, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.where(d > dead_zone, 1.0 - dead_zone / d, 0.0)
+        g = g * f[:, None]
     return g, lines
 
 
