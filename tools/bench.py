@@ -238,6 +238,13 @@ def texture_errors(Vs, F, data: CaptureData, frames) -> list:
     return out
 
 
+def texture_floor(data: CaptureData, frames) -> float:
+    """The texture error of the ground-truth mesh itself (exact correspondence): the metric's
+    floor on this capture (resampling, antialiased edges, lighting that changes as the
+    surface turns), to read the trackers' texture errors against."""
+    return float(np.mean(texture_errors([data.gt(f) for f in frames], data.F_gt, data, frames)))
+
+
 # ============================================================================================
 # methods
 # ============================================================================================
@@ -754,7 +761,9 @@ def build_report(results: dict) -> str:
         L += method_table(cap) + [""]
         s = cap["methods"]["tracker"]["summary"]
         L += ["Issue 4 acceptance on this capture:", ""] + acceptance(cap) + [""]
+        fl = (results.get("texture_floor") or {}).get("values", {}).get(name)
         L += [f"Tracker: texture error {_num(s.get('texture_error'), '{:.2f}')}"
+              + (f" (the ground truth's own: {fl:.2f}, the metric's floor here)" if fl is not None else "")
               + (f" (non-rigid ICP: {_num(cap['methods']['nricp']['summary'].get('texture_error'), '{:.2f}')})"
                  if "nricp" in cap["methods"] else "")
               + f"; initial mesh {_num(s.get('initial_seconds'), '{:.1f}')} s; "
@@ -778,7 +787,10 @@ def build_report(results: dict) -> str:
               "of t, compared with the images of t+1; mean squared error per pixel and channel on 256 "
               "levels), averaged over the frame pairs.", "",
               _section_run(ab), ""]
-        L += ablation_table(ab) + ["", "The paper's claims (Sec. 3.1):", ""] + paper_claims(ab) + [""]
+        fl = (results.get("texture_floor") or {}).get("values", {}).get(ab["capture"])
+        L += ablation_table(ab) + [""] + ([f"The ground truth's own texture error on this capture (all its frames): "
+                                           f"{fl:.2f}.", ""] if fl is not None else [])
+        L += ["The paper's claims (Sec. 3.1):", ""] + paper_claims(ab) + [""]
         L += [f"![ablations](docs/benchmarks/ablations_drift.png)", ""]
     i3 = results.get("issue3")
     if i3:
@@ -798,8 +810,9 @@ def build_report(results: dict) -> str:
                   f"**{'PASS' if r1['sd'] < 0.005 else 'FAIL'}**",
                   f"- its summed E_e lower than the raw hull's: {r1['E_e_sum']:.1f} vs {r0['E_e_sum']:.1f} "
                   f"-> **{'PASS' if r1['E_e_sum'] < r0['E_e_sum'] else 'FAIL'}** (per vertex: "
-                  f"{r1['E_e_mean']:.4f} vs {r0['E_e_mean']:.4f}; the meshes have different vertex "
-                  "counts)", ""]
+                  f"{r1['E_e_mean']:.4f} vs {r0['E_e_mean']:.4f}"
+                  + ("; the meshes have different vertex counts" if r1["vertices"] != r0["vertices"] else "")
+                  + ")", ""]
         if "speed" in i3:
             sp = i3["speed"]
             L += [f"dome-lkB ({sp['cameras']} cameras {sp['resolution'][0]}x{sp['resolution'][1]}), "
@@ -813,6 +826,16 @@ def build_report(results: dict) -> str:
         if "check_visual_hull" in i3:
             L += ["`tools/check_visual_hull.py` output:", "", "```", i3["check_visual_hull"]["output"].rstrip(),
                   "```", ""]
+    tf = results.get("texture_floor")
+    if tf:
+        L += ["## Texture error of the ground truth", "",
+              "The paper's texture error of the ground-truth mesh itself (exact correspondence): the "
+              "floor of the metric on these captures (image resampling, antialiased edges, shading that "
+              "changes as the surface turns). The captures' noise textures are far richer than a real "
+              "costume, so the absolute values are not comparable with the paper's 9.82-10.20.", "",
+              "| capture | texture error (MSE, 256 levels) |", "|---|---|"]
+        L += [f"| {k} | {v:.2f} |" for k, v in tf["values"].items()]
+        L += ["", _section_run(tf), ""]
     sp = results.get("speed")
     if sp:
         L += ["## Speed (scale capture: ~35,000 vertices, 15 cameras at 1024x768)", "", _section_run(sp), ""]
@@ -913,7 +936,8 @@ def _denull(x):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="./emc bench", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--captures", help=f"comma-separated presets (default {','.join(DEFAULT_CAPTURES)})")
+    ap.add_argument("--captures", help=f"comma-separated presets (default {','.join(DEFAULT_CAPTURES)}; "
+                    "'none' for only the speed benchmark, e.g. --captures none --skip-issue3)")
     ap.add_argument("--full", action="store_true", help="full-size captures (rendered on demand into the cache)")
     ap.add_argument("--vertices", type=int, default=3000, help="tracker mesh vertices (default 3000)")
     ap.add_argument("--frames", type=int, help="only the first N frames of each capture")
@@ -930,6 +954,8 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-dome-check", action="store_true", help="skip tools/check_visual_hull.py")
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--fresh", action="store_true", help="drop sections kept from earlier runs")
+    ap.add_argument("--texture-floor-only", action="store_true",
+                    help="only measure the ground truth's own texture error on the captures")
     ap.add_argument("--report-only", action="store_true",
                     help="rebuild BENCHMARKS.md and the plots from the stored results")
     ap.add_argument("--out-dir", default=str(OUT_DIR))
@@ -953,9 +979,23 @@ def main(argv=None) -> int:
     head = {"machine": machine, "command": command}
     if args.report_only:
         results = load_results(out_dir)
+    elif args.texture_floor_only:
+        names = args.captures.split(",") if args.captures else list(DEFAULT_CAPTURES)
+        ts = time.perf_counter()
+        floor = {}
+        for name in names:
+            data = CaptureData(ROOT / "samples" / name, name)
+            fr = data.frames[: args.frames] if args.frames else data.frames
+            floor[name] = texture_floor(data, fr)
+            print(f"{name}: ground truth's texture error {floor[name]:.2f}")
+        floor = {**(load_results(out_dir).get("texture_floor") or {}).get("values", {}), **floor}
+        sec = {"values": floor, "command": command}
+        sec["run"] = _run_info(time.perf_counter() - ts)
+        results = save_section(out_dir, "texture_floor", sec)
     else:
         settings = TrackerSettings(vertices=args.vertices)
-        names = args.captures.split(",") if args.captures else list(DEFAULT_CAPTURES)
+        names = ([] if args.captures == "none" else args.captures.split(",")) if args.captures \
+            else list(DEFAULT_CAPTURES)
         sys.path.insert(0, str(ROOT / "samples"))
         from render_capture import ensure_capture
 
@@ -983,6 +1023,13 @@ def main(argv=None) -> int:
             i3["command"] = command
             i3["run"] = _run_info(i3["seconds"])
             save_section(out_dir, "issue3", i3)
+        ts = time.perf_counter()
+        floor = {} if not runs else {name: texture_floor(d, d.frames[: args.frames] if args.frames else d.frames)
+                 for name, (d, _) in runs.items()}
+        floor = {**(load_results(out_dir).get("texture_floor") or {}).get("values", {}), **floor}
+        sec = {"values": floor, "command": command, "run": _run_info(time.perf_counter() - ts)}
+        if runs:
+            save_section(out_dir, "texture_floor", sec)
         if not args.skip_speed:
             ts = time.perf_counter()
             sp = bench_speed(args, settings)
@@ -1005,7 +1052,25 @@ def _run_info(seconds) -> dict:
         load = [round(x, 2) for x in os.getloadavg()]
     except OSError:
         load = None
-    return {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "load_average": load, "seconds": seconds}
+    return {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "load_average": load, "seconds": seconds,
+            "commit": _COMMIT}
+
+
+def _git_commit() -> str:
+    """The checkout's commit, with ``+dirty core`` when core/ has uncommitted changes."""
+    import subprocess
+
+    try:
+        h = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                           text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "core"], cwd=ROOT, capture_output=True,
+                               text=True, timeout=10).stdout.strip()
+        return h + (" +dirty core" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+_COMMIT = _git_commit()
 
 
 def _sections_total(results: dict) -> str:
@@ -1019,8 +1084,9 @@ def _sections_total(results: dict) -> str:
 
 def _section_run(sec: dict) -> str:
     r = sec.get("run") or {}
-    return (f"Ran {r.get('date', '?')} in {_num(r.get('seconds'), '{:.0f}')} s (load average then "
-            f"{r.get('load_average')}); reproduce: `{sec.get('command')}`")
+    return (f"Ran {r.get('date', '?')} at commit {r.get('commit', 'unknown')} in "
+            f"{_num(r.get('seconds'), '{:.0f}')} s (load average then {r.get('load_average')}); "
+            f"reproduce: `{sec.get('command')}`")
 
 
 def _save(results, path):
@@ -1042,7 +1108,9 @@ def save_section(out_dir, key: str, value: dict, extra: dict | None = None) -> d
     out_dir = Path(out_dir)
     sec = out_dir / "sections"
     sec.mkdir(parents=True, exist_ok=True)
-    with open(out_dir / ".lock", "w") as lock:
+    import tempfile
+
+    with open(Path(tempfile.gettempdir()) / "emc_bench.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if key:
             _save(value, sec / (key.replace("/", "__") + ".json"))
