@@ -73,6 +73,11 @@ __all__ = ["TextureStats", "tangent_frames", "patch_offsets", "sample_patches",
            "reference_textures", "photometric_energy", "photometric_force"]
 
 _EPS = 0.02
+#: A (vertex, camera) texture whose RMS contrast (per channel, values in [0, 1]) is below this
+#: is left out of C_v: photo-consistency is undefined on a flat patch, and its normalised values
+#: are image noise. Without the gate, the near-uniform legs of the `crossing` capture turn F_e
+#: into noise that crumples the frame-0 mesh (measured in BENCHMARKS.md). 0.04 is 10 grey levels.
+MIN_CONTRAST = 0.04
 #: how :func:`photometric_force` differentiates E_e when not told: "analytic" or "fd"
 DEFAULT_GRADIENT = "analytic"
 _COLS = 4096          # cv2.remap map width (maps must stay below 32767 in each dimension)
@@ -215,10 +220,12 @@ def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
     ok = inside.reshape(k, m * s).all(1)
     val = _remap(view.image, u, v)
     tex = val.reshape(k, m, s, 3)
+    centred = tex - tex.mean(axis=2, keepdims=True)
+    contrast = np.sqrt(np.mean(centred * centred, axis=(2, 3)))          # (k, m)
+    ok &= (contrast >= np.float32(MIN_CONTRAST)).all(1)
     if normalize == "zncc":
-        tex = tex - tex.mean(axis=2, keepdims=True)
-        rms = np.sqrt(np.mean(tex * tex, axis=(2, 3), keepdims=True) + np.float32(_EPS ** 2))
-        tex = tex / rms
+        rms = np.sqrt(contrast[:, :, None, None] ** 2 + np.float32(_EPS ** 2))
+        tex = centred / rms
     return tex.reshape(k, m, s * 3).astype(np.float32, copy=False), ok
 
 
@@ -367,10 +374,12 @@ def _patch_values_and_jacobian(V, normals, view: View, idx, spacing, size, norma
     val = _remap(img, u, v).reshape(k, s, 9)
     x = val[..., :3]                                                  # (k, s, 3)
     G = np.stack([val[..., 3:6], val[..., 6:9]], axis=-1)             # (k, s, 3, 2) d x / d uv
+    c = x - x.mean(axis=1, keepdims=True)
+    contrast = np.sqrt(np.mean(c * c, axis=(1, 2)))                    # (k,)
+    ok &= contrast >= np.float32(MIN_CONTRAST)
     if normalize == "zncc":
-        c = x - x.mean(axis=1, keepdims=True)
         dc = G - G.mean(axis=1, keepdims=True)
-        r = np.sqrt(np.mean(c * c, axis=(1, 2)) + np.float32(_EPS ** 2))   # (k,)
+        r = np.sqrt(contrast ** 2 + np.float32(_EPS ** 2))                 # (k,)
         p = (c / r[:, None, None]).reshape(k, 3 * s)
         dc = dc.reshape(k, 3 * s, 2)
         # d r = mean(p . dc); d p = (dc - p d r) / r
