@@ -71,7 +71,7 @@ def test_summary_takes_worst_frames():
 def test_report_holds_the_given_numbers():
     md = bench.build_report(_results())
     assert "host `box`, CPU Toy CPU, 2 logical cores" in md
-    assert "whole bench run: 123 s" in md
+    assert "took 123 s" in md
     # tracker row: mean of the per-frame drift means over frames 1-2, worst frame, worst max
     assert "| tracker (full model) | 0.82 % (1.23 %) | 3.69 % |" in md
     assert "| per-frame visual hull | n/a (no correspondence) |" in md
@@ -80,7 +80,7 @@ def test_report_holds_the_given_numbers():
     assert "min 0.9412 -> **FAIL**" in md
     assert "max 2 -> **FAIL**" in md
     assert "texture error 12.34" in md
-    assert "Reproduce: `./emc bench --captures toy`" in md
+    assert "reproduce: `./emc bench --captures toy`" in md
     assert "| 2 | 1.60 % | 1.23 % | 3.69 % |" in md      # per-frame row with the GT motion
     # legs: the hull fuses at frames 1 and 2, the tracker keeps them apart at frame 1 only
     assert "frames [1, 2]; at 1 of those 2 frames" in md
