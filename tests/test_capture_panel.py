@@ -36,7 +36,7 @@ def small_settings(scene):
     e.initial.hull_resolution = 32
     e.initial.iterations = 10
     e.initial.texture_size = 64
-    e.tracking.max_iterations = 6
+    e.tracking.max_iterations = 20
     e.tracking.flow_hull_resolution = 24
     e.tracking.visibility_scale = 1.0
 

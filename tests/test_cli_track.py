@@ -31,7 +31,7 @@ from _sphere_scene import ring_cameras, texture  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 RADIUS = 0.5
 STEP = 0.04
-FAST = ["--vertices", "400", "--max-iterations", "6", "--initial-iterations", "10",
+FAST = ["--vertices", "400", "--max-iterations", "20", "--initial-iterations", "10",
         "--hull-resolution", "40"]
 
 
