@@ -149,7 +149,7 @@ def _masks_rig(frame: Frame):
     return [v.mask for v in frame.views], Rig(frame.cameras)
 
 
-def initial_state(frame: Frame, settings: TrackerSettings, template=None, log=None):
+def initial_state(frame: Frame, settings: TrackerSettings, template=None):
     """Step 1: the initial elastic mesh of the first frame.
 
     Parameters
@@ -381,7 +381,7 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
 
     if resume is None:
         first = observe(frames[0])
-        V, F, d = initial_state(first, settings, template, log)
+        V, F, d = initial_state(first, settings, template)
         state = _State(F, V.copy(), V, V.copy(), first, frames[0])
         yield FrameResult(frames[0], V, d, faces=F)
         todo = frames[1:]

@@ -149,10 +149,7 @@ class EMC_OT_build_initial_mesh(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        r = stages.capture_reason(context.scene)
-        if r:
-            cls.poll_message_set(r)
-        return not r
+        return stages.poll_reason(cls, stages.capture_reason(context.scene))
 
     def execute(self, context):
         r = stages.rebuild_reason(context) if self.rebuild else stages.initial_mesh_reason(context)

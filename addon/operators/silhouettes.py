@@ -126,10 +126,7 @@ class EMC_OT_preview_silhouettes(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        r = stages.capture_reason(context.scene)
-        if r:
-            cls.poll_message_set(r)
-        return not r
+        return stages.poll_reason(cls, stages.capture_reason(context.scene))
 
     def execute(self, context):
         scene = context.scene

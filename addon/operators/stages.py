@@ -156,6 +156,13 @@ def clear_cache():
 
 # --------------------------------------------------------------------------- reasons
 
+def poll_reason(cls, reason: str) -> bool:
+    """An operator's poll: True when ``reason`` is empty, else show it as the poll message."""
+    if reason:
+        cls.poll_message_set(reason)
+    return not reason
+
+
 def capture_reason(scene) -> str:
     """"" when a capture is imported and loadable, else why not."""
     if capture_collection(scene) is None or not scene.emc.capture_path:

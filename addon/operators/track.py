@@ -189,10 +189,7 @@ class EMC_OT_track(bpy.types.Operator):
         if running_job() is not None:
             cls.poll_message_set("Tracking is already running (ESC cancels it)")
             return False
-        r = stages.capture_reason(context.scene)
-        if r:
-            cls.poll_message_set(r)
-        return not r
+        return stages.poll_reason(cls, stages.capture_reason(context.scene))
 
     def _prepare(self, context):
         try:
