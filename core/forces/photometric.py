@@ -301,93 +301,117 @@ def projection_jacobian(camera, X):
     with np.errstate(divide="ignore", invalid="ignore"):
         x, y = Xc[:, 0] / z, Xc[:, 1] / z
         iz = 1.0 / z
-    k = len(X)
-    # d(x, y) / d Xc
-    Jn = np.zeros((k, 2, 3))
-    Jn[:, 0, 0] = iz
-    Jn[:, 0, 2] = -x * iz
-    Jn[:, 1, 1] = iz
-    Jn[:, 1, 2] = -y * iz
+    # d(x, y) / d X = d(x, y) / d Xc  R, with d x / d Xc = (1/z, 0, -x/z) and likewise for y
+    A = np.empty((len(X), 2, 3))
+    A[:, 0] = iz[:, None] * (R[0] - x[:, None] * R[2])
+    A[:, 1] = iz[:, None] * (R[1] - y[:, None] * R[2])
     if camera.has_distortion:
         eps = 1e-7
         xd, yd = _distort(x, y, camera.dist)
         xa, ya = _distort(x + eps, y, camera.dist)
         xb, yb = _distort(x, y + eps, camera.dist)
-        D = np.empty((k, 2, 2))
-        D[:, 0, 0], D[:, 1, 0] = (xa - xd) / eps, (ya - yd) / eps
-        D[:, 0, 1], D[:, 1, 1] = (xb - xd) / eps, (yb - yd) / eps
-        Jn = D @ Jn
+        d00, d10 = (xa - xd) / eps, (ya - yd) / eps
+        d01, d11 = (xb - xd) / eps, (yb - yd) / eps
+        A0 = d00[:, None] * A[:, 0] + d01[:, None] * A[:, 1]
+        A[:, 1] = d10[:, None] * A[:, 0] + d11[:, None] * A[:, 1]
+        A[:, 0] = A0
         x, y = xd, yd
     K = camera.K
-    Kp = np.array([[K[0, 0], K[0, 1]], [0.0, K[1, 1]]])
     uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=1)
-    J = np.einsum("ab,kbc,cd->kad", Kp, Jn, R)
+    J = np.empty_like(A)
+    J[:, 0] = K[0, 0] * A[:, 0] + K[0, 1] * A[:, 1]
+    J[:, 1] = K[1, 1] * A[:, 1]
     return uv, J
 
 
-def _patch_values_and_jacobian(V, normals, view: View, idx, spacing, size, normalize):
-    """Patches of vertices ``idx`` in one view and their derivative with respect to a
-    translation of the vertex (the whole patch moving with it, as in the finite differences).
+def _patch_values_and_jacobian(V, normals, view: View, idx, spacing, size, normalize,
+                               frames=None):
+    """Patches of vertices ``idx`` in one view and what their derivative with respect to a
+    translation of the vertex (the whole patch moving with it, as in the finite differences)
+    is made of.
 
     The patch samples are placed by the first-order expansion of the projection about the
     vertex, ``uv_i = uv(q) + J (a_i t1 + b_i t2)`` (the patch spans one mean edge, a few
     pixels; the second-order term is below 0.01 px, measured by tools/bench_speed.py), and
     the same ``J`` maps every sample's translation to pixels, so
-    ``dp/dq = M J`` with ``M = dp/d(uv)`` (D, 2) from the image derivatives.
+    ``dp/dq = M J`` with ``M = dp/d(uv)`` (D, 2) from the image derivatives. ``M`` itself is
+    not formed: with ZNCC, ``M = (dc - p dr^T) / r`` (``dc`` the centred image derivatives,
+    ``dr = mean(p . dc)``), so ``w^T M = (w^T dc - (w . p) dr^T) / r`` is contracted from
+    ``dc``, ``dr`` and ``r`` (:func:`_contract`).
 
     Returns
     -------
     p : (k, D) float32
-        Texture vectors (normalised as ``normalize``), ``D = 3 size^2``.
-    M : (k, D, 2) float32
-        ``d p / d uv`` (a translation of the whole patch in the image).
+        Texture vectors (normalised as ``normalize``), ``D = 3 size^2``, ordered sample-major
+        (RGB of sample 0, then of sample 1, ...).
+    dc : (k, s, 6) float32
+        Per sample, the x derivatives of R, G, B then the y derivatives (centred over the
+        patch with ZNCC).
+    dr : (k, 2) float32
+        ``d r / d uv`` (zeros without normalisation).
+    r : (k,) float32
+        The patch's normaliser (ones without normalisation).
     J : (k, 2, 3) float64
         ``d uv / d q`` at the vertex.
     ok : (k,) bool
         Vertex in front of the camera and every sample inside the image, and inside the
         silhouette's bounding box widened by ``_CROP_MARGIN`` (32) pixels (a patch farther
-        than that from the observed silhouette sees only background).
+        than that from the observed silhouette sees only background), and the patch's
+        contrast at least :data:`MIN_CONTRAST`.
     """
     cam = view.camera
     q = np.asarray(V, np.float64)[idx]
-    n = np.asarray(normals, np.float64)[idx]
-    t1, t2 = tangent_frames(n)
-    g = patch_offsets(size) * float(spacing)                          # (s, 2)
+    if frames is None:
+        t1, t2 = tangent_frames(np.asarray(normals, np.float64)[idx])
+    else:                                   # tangent frames of all vertices, computed once
+        t1, t2 = frames[0][idx], frames[1][idx]
+    g = (patch_offsets(size) * float(spacing)).astype(np.float32)     # (s, 2)
     uv0, J = projection_jacobian(cam, q)                              # (k, 2), (k, 2, 3)
-    Jt1 = np.einsum("kab,kb->ka", J, t1)
-    Jt2 = np.einsum("kab,kb->ka", J, t2)
-    uv = uv0[:, None, :] + g[None, :, 0, None] * Jt1[:, None, :] + g[None, :, 1, None] * Jt2[:, None, :]
-    k, s = len(idx), len(g)
-    u = uv[..., 0].ravel().astype(np.float32)
-    v = uv[..., 1].ravel().astype(np.float32)
+    Jt1 = np.einsum("kab,kb->ak", J, t1).astype(np.float32)          # (2, k)
+    Jt2 = np.einsum("kab,kb->ak", J, t2).astype(np.float32)
     img, (x0, y0) = _rgb_derivatives(view)
     h, w = img.shape[:2]
-    u -= np.float32(x0)
-    v -= np.float32(y0)
+    k, s = len(idx), len(g)
+    uv0 = uv0.astype(np.float32)
+    u = (uv0[:, 0, None] - np.float32(x0)) + Jt1[0][:, None] * g[:, 0] + Jt2[0][:, None] * g[:, 1]
+    v = (uv0[:, 1, None] - np.float32(y0)) + Jt1[1][:, None] * g[:, 0] + Jt2[1][:, None] * g[:, 1]
     front = cam.depth(q) > 1e-9
     with np.errstate(invalid="ignore"):
         inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
-    inside &= np.repeat(front, s)
+    inside &= front[:, None]
     u[~inside] = -10.0
     v[~inside] = -10.0
-    ok = inside.reshape(k, s).all(1)
-    val = _remap(img, u, v).reshape(k, s, 9)
-    x = val[..., :3]                                                  # (k, s, 3)
-    G = np.stack([val[..., 3:6], val[..., 6:9]], axis=-1)             # (k, s, 3, 2) d x / d uv
-    c = x - x.mean(axis=1, keepdims=True)
-    contrast = np.sqrt(np.mean(c * c, axis=(1, 2)))                    # (k,)
-    ok &= contrast >= np.float32(MIN_CONTRAST)
+    ok = inside.all(1)
+    val = _remap(img, u.ravel(), v.ravel()).reshape(k, s, 9)
     if normalize == "zncc":
-        dc = G - G.mean(axis=1, keepdims=True)
-        r = np.sqrt(contrast ** 2 + np.float32(_EPS ** 2))                 # (k,)
-        p = (c / r[:, None, None]).reshape(k, 3 * s)
-        dc = dc.reshape(k, 3 * s, 2)
-        # d r = mean(p . dc); d p = (dc - p d r) / r
-        dr = np.einsum("kd,kda->ka", p, dc) / np.float32(3 * s)
-        M = (dc - p[:, :, None] * dr[:, None, :]) / r[:, None, None]
+        # centre values and derivatives over the patch (the mean as one BLAS product)
+        avg = np.tile(np.eye(9, dtype=np.float32) / np.float32(s), (s, 1))     # (s 9, 9)
+        val -= (val.reshape(k, s * 9) @ avg)[:, None, :]
+    c = val[..., :3]                                                  # (k, s, 3)
+    contrast = np.sqrt(np.einsum("ksc,ksc->k", c, c) / np.float32(3 * s))   # (k,)
+    ok &= contrast >= np.float32(MIN_CONTRAST)
+    dc = val[..., 3:]                                                 # (k, s, 6)
+    if normalize == "zncc":
+        r = np.sqrt(contrast ** 2 + np.float32(_EPS ** 2))           # (k,)
+        p = c / r[:, None, None]
+        # d r / d uv = mean(p . dc)
+        dr = np.stack([np.einsum("ksc,ksc->k", p, dc[..., 0:3]),
+                       np.einsum("ksc,ksc->k", p, dc[..., 3:6])], axis=1) / np.float32(3 * s)
+        p = p.reshape(k, 3 * s)
     else:
-        p, M = x.reshape(k, 3 * s), G.reshape(k, 3 * s, 2)
-    return p, M, J, ok
+        p = np.ascontiguousarray(c).reshape(k, 3 * s)
+        r, dr = np.ones(k, np.float32), np.zeros((k, 2), np.float32)
+    return p, dc, dr, r, J, ok
+
+
+def _contract(wv, p, dc, dr, r):
+    """``w^T M`` (k, 2) for residuals ``wv`` (k, D): see :func:`_patch_values_and_jacobian`."""
+    k = len(wv)
+    w3 = wv.reshape(k, dc.shape[1], 3)
+    wp = np.einsum("kd,kd->k", wv, p)
+    gx = np.einsum("ksc,ksc->k", w3, dc[..., 0:3])
+    gy = np.einsum("ksc,ksc->k", w3, dc[..., 3:6])
+    return (np.stack([gx, gy], axis=1) - wp[:, None] * dr) / r[:, None]
 
 
 def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min_cos, reference):
@@ -395,7 +419,8 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
 
     ``grad E = 2/N sum_{c in C_v} J_c^T M_c^T (p_c - pbar)`` (the C_v0 textures are fixed).
     Two passes over the cameras: the first samples the patches and accumulates the sums of
-    Eq. (3), the second contracts with ``p_c - pbar`` (per pair: D x 2 values kept, float32).
+    Eq. (3), the second contracts with ``p_c - pbar`` (per pair: the patch's D values and
+    2 D derivatives kept, float32).
     """
     V = np.asarray(V, np.float64)
     visible = np.asarray(visible, bool)
@@ -407,6 +432,7 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     S = np.zeros((n, D))
     Q = np.zeros(n)
     normals = np.asarray(normals, np.float64)
+    frames = tangent_frames(normals)
     kept = []
     for c, view in enumerate(views):
         idx = np.flatnonzero(visible[:, c])
@@ -416,12 +442,14 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
             idx = idx[cos >= min_cos]
         if len(idx) == 0:
             continue
-        p, M, J, ok = _patch_values_and_jacobian(V, normals, view, idx, spacing, size, normalize)
-        idx, p, M, J = idx[ok], p[ok], M[ok], J[ok]
+        p, dc, dr, r, J, ok = _patch_values_and_jacobian(V, normals, view, idx, spacing, size,
+                                                         normalize, frames)
+        if not ok.all():
+            idx, p, dc, dr, r, J = idx[ok], p[ok], dc[ok], dr[ok], r[ok], J[ok]
         count[idx] += 1
         S[idx] += p
         Q[idx] += np.einsum("ij,ij->i", p, p, dtype=np.float64)
-        kept.append((idx, p, M, J))
+        kept.append((idx, p, dc, dr, r, J))
     E = TextureStats(count, S, Q).energy(reference)
     N, St = count, S
     if reference is not None:
@@ -429,9 +457,8 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     with np.errstate(invalid="ignore", divide="ignore"):
         pbar = (St / N[:, None]).astype(np.float32)
     grad = np.zeros((n, 3))
-    for idx, p, M, J in kept:
-        w = p - pbar[idx]
-        gu = np.einsum("kd,kda->ka", w, M).astype(np.float64)          # (k, 2)
+    for idx, p, dc, dr, r, J in kept:
+        gu = _contract(p - pbar[idx], p, dc, dr, r).astype(np.float64)   # (k, 2)
         grad[idx] += gu[:, 0, None] * J[:, 0] + gu[:, 1, None] * J[:, 1]
     with np.errstate(invalid="ignore", divide="ignore"):
         grad *= (2.0 / N)[:, None]
