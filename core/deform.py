@@ -62,6 +62,7 @@ from .forces.silhouette import silhouette_force
 from .forces.smoothness import Springs, scale_free_rest, smoothness_force, springs_for_mesh
 from .mesh import edges as mesh_edges
 from .mesh import vertex_normals
+from .threads import map_threads
 
 __all__ = ["DivergenceError", "IntegratorSettings", "MeshState", "ForceModel", "DeformResult",
            "deform"]
@@ -225,7 +226,7 @@ class ForceModel:
         t0 = time.perf_counter()
         cams = self.frame.cameras
         scale = self.visibility_kw.get("scale", 1.0)
-        depths = [render_depth(V, self.F, c, scale, cull_backfaces=True) for c in cams]
+        depths = map_threads(lambda c: render_depth(V, self.F, c, scale, cull_backfaces=True), cams)
         kw = {k: v for k, v in self.visibility_kw.items() if k != "scale"}
         vis = visible_vertices(V, self.F, cams, depth_maps=depths, **kw)
         contour = None
@@ -234,9 +235,10 @@ class ForceModel:
                 from .mesh import edge_faces
                 self._topology = edge_faces(self.F)
             planes = face_planes(V, self.F)
-            contour = np.stack([contour_generators(V, self.F, c, depth=d, radius=self.contour_radius,
-                                                   topology=self._topology, planes=planes)
-                                for c, d in zip(cams, depths)], axis=1)
+            contour = np.stack(map_threads(
+                lambda cd: contour_generators(V, self.F, cd[0], depth=cd[1], radius=self.contour_radius,
+                                              topology=self._topology, planes=planes),
+                zip(cams, depths)), axis=1)
         self._time("refresh", t0)
         return MeshState(vis, contour, ~vis.any(axis=1))
 

@@ -32,6 +32,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from .threads import worker_count
+
 __all__ = ["target_edge_length", "edge_length_cv", "isotropic_remesh", "closest_points_on_mesh"]
 
 
@@ -155,7 +157,7 @@ class _Surface:
 
     def project(self, P, k: int | None = None):
         k = self.k if k is None else min(int(k), len(self.F))
-        _, idx = self.tree.query(P, k=k)
+        _, idx = self.tree.query(P, k=k, workers=worker_count())
         idx = idx.reshape(len(P), -1)
         tri = self.F[idx]                                      # (n, k, 3)
         rp = np.repeat(P, idx.shape[1], axis=0)

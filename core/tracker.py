@@ -55,6 +55,7 @@ from .mesh import vertex_normals
 from .metrics import self_intersection_count, silhouette_iou
 from .motion_flow import motion_flow
 from .visibility import render_depth, visible_vertices
+from .threads import blas_threads, map_threads
 from .visual_hull import HullError, visual_hull_mesh
 
 __all__ = ["TrackerSettings", "FrameResult", "TrackError", "initial_state", "track_frame",
@@ -95,7 +96,10 @@ class TrackerSettings:
     texture_propagation: bool = True     # 2.3.2 / Eq. (14) on/off
     texture_threshold: float = 0.02      # T of Eq. (13)
     propagation_radius: float = 3.0      # Eq. (14) neighbourhood, mean edge lengths
-    iou_supersample: int = 2             # pixel coverage of the diagnostic IoU
+    # Pixel coverage of the diagnostic IoU: 1 samples pixel centres (exact for the rendered
+    # mesh, 1.0 s per frame at 15 cameras 1024x768 and 15k vertices; 2 took 2.7 s). The
+    # benchmark scores IoU itself with 4 x 4 coverage (core.metrics.silhouette_ious).
+    iou_supersample: int = 1
     photometric_smoothing: int = 2       # 1-ring averaging passes on F_e (core.deform.ForceModel)
     # Mean edge lengths around a flow line's end where F_d is zero (core.forces.drift). The
     # geometric motion flow is uncertain along the surface by about half the motion; with no
@@ -139,8 +143,9 @@ class _State:
 
 
 def _frame_iou(V, F, frame: Frame, supersample: int) -> dict:
-    return {v.camera.name: float(silhouette_iou(V, F, v.camera, v.mask, supersample))
-            for v in frame.views}
+    ious = map_threads(lambda v: float(silhouette_iou(V, F, v.camera, v.mask, supersample)),
+                       frame.views)
+    return {v.camera.name: x for v, x in zip(frame.views, ious)}
 
 
 def _masks_rig(frame: Frame):
@@ -151,6 +156,8 @@ def _masks_rig(frame: Frame):
 
 def initial_state(frame: Frame, settings: TrackerSettings, template=None):
     """Step 1: the initial elastic mesh of the first frame.
+
+    Runs with the BLAS libraries limited to one thread (:func:`core.threads.blas_threads`).
 
     Parameters
     ----------
@@ -164,6 +171,11 @@ def initial_state(frame: Frame, settings: TrackerSettings, template=None):
     -------
     (V, F, diagnostics)
     """
+    with blas_threads():
+        return _initial_state(frame, settings, template)
+
+
+def _initial_state(frame: Frame, settings: TrackerSettings, template=None):
     t0 = time.perf_counter()
     masks, rig = _masks_rig(frame)
     if template is None:
@@ -218,7 +230,7 @@ def _gradient_strength(V, views, visible) -> np.ndarray:
 
 
 def _visibility(V, F, frame: Frame, scale: float) -> np.ndarray:
-    depths = [render_depth(V, F, c, scale, cull_backfaces=True) for c in frame.cameras]
+    depths = map_threads(lambda c: render_depth(V, F, c, scale, cull_backfaces=True), frame.cameras)
     return visible_vertices(V, F, frame.cameras, depth_maps=depths)
 
 
@@ -258,7 +270,15 @@ class _TextureLeader:
 
 def track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0: Springs,
                 cancel=None) -> FrameResult:
-    """Steps 2 to 5 for one frame: deform the mesh of ``t`` (``state``) onto ``frame`` (t+1)."""
+    """Steps 2 to 5 for one frame: deform the mesh of ``t`` (``state``) onto ``frame`` (t+1).
+
+    Runs with the BLAS libraries limited to one thread (:func:`core.threads.blas_threads`)."""
+    with blas_threads():
+        return _track_frame(state, frame, settings, springs0, cancel)
+
+
+def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0: Springs,
+                 cancel=None) -> FrameResult:
     t0 = time.perf_counter()
     F = state.F
     w = settings.weights

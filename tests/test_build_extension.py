@@ -45,9 +45,12 @@ def test_read_pins_requires_exact_pins(tmp_path):
     req = tmp_path / "requirements.txt"
     req.write_text("scipy>=1.13\nopencv-python-headless==4.11.0.86  # comment\n")
     with pytest.raises(be.BuildError, match="scipy must be pinned exactly"):
-        be.read_pins(req)
+        be.read_pins(req, ("scipy", "opencv-python-headless"))
     req.write_text("scipy==1.13.1\nopencv_python_headless == 4.11.0.86\n")
-    assert be.read_pins(req) == {"scipy": "1.13.1", "opencv-python-headless": "4.11.0.86"}
+    names = ("scipy", "opencv-python-headless")
+    assert be.read_pins(req, names) == {"scipy": "1.13.1", "opencv-python-headless": "4.11.0.86"}
+    with pytest.raises(be.BuildError, match="threadpoolctl .*not listed"):
+        be.read_pins(req, names + ("threadpoolctl",))
 
 
 def test_wheel_platforms_maps_tags_to_blender_platforms():
@@ -88,13 +91,15 @@ def test_zip_bundles_scipy_and_opencv_for_every_platform_and_no_numpy(built_zip)
         manifest = tomllib.loads(zf.read("blender_manifest.toml").decode())
     wheels = sorted(n for n in names if n.endswith(".whl"))
     assert all(n.startswith("wheels/") for n in wheels)
+    expected = 0
     for dist, version in PINS.items():
         prefix = f"wheels/{dist.replace('-', '_')}-{version}-"
         ours = [n for n in wheels if n.startswith(prefix)]
         for platform in be.PLATFORMS:
-            hits = [n for n in ours if platform in be.wheel_platforms(n)]
+            hits = [n for n in ours if {platform, "any"} & be.wheel_platforms(n)]
             assert len(hits) == 1, f"{dist}=={version} for {platform}: {hits} in {wheels}"
-    assert len(wheels) == len(PINS) * len(be.PLATFORMS)
+        expected += 1 if any("any" in be.wheel_platforms(n) for n in ours) else len(be.PLATFORMS)
+    assert len(wheels) == expected, "one wheel per platform, one for a pure-Python distribution"
     assert not [n for n in names if re.search(r"(^|/)numpy", n)], "numpy must not be bundled"
     assert sorted(manifest["wheels"]) == sorted("./" + n for n in wheels)
     assert manifest["platforms"] == list(be.PLATFORMS)

@@ -1,7 +1,8 @@
 """Build the installable extension ``.zip`` (``./emc build``).
 
-The zip bundles the wheels of the compiled dependencies that Blender does not ship (SciPy and
-OpenCV; never NumPy, which Blender 4.2-5.0 bundle as 1.26.x) for every supported platform, so
+The zip bundles the wheels of the dependencies that Blender does not ship (SciPy and OpenCV,
+and the pure-Python threadpoolctl once for all; never NumPy, which Blender 4.2-5.0 bundle as
+1.26.x) for every supported platform, so
 that Blender installs the right ones into its extensions' site-packages on install.
 
 Steps:
@@ -41,7 +42,7 @@ DIST_DIR = ROOT / "dist"
 BUILD_DIR = ROOT / "build"
 
 #: Distributions bundled as wheels (their exact pins are read from requirements.txt).
-BUNDLED = ("scipy", "opencv-python-headless")
+BUNDLED = ("scipy", "opencv-python-headless", "threadpoolctl")
 #: Never bundled: Blender ships it, and a second copy would shadow Blender's own.
 NEVER_BUNDLED = ("numpy",)
 
@@ -418,7 +419,8 @@ def build(out_dir: Path = DIST_DIR, platforms=PLATFORMS, *, split: bool = False,
     wheels = fetch_wheels(pins, platforms, cache_dir, refresh=refresh, log=log)
     for w in wheels:
         log(f"  {w.platform:12s} {w.path.name}")
-    macs = [(_macos_min(w.path.name), w.path.name) for w in wheels if w.platform.startswith("macos")]
+    macs = [(_macos_min(w.path.name), w.path.name) for w in wheels
+            if w.platform.startswith("macos") and _macos_min(w.path.name) is not None]
     if macs:
         need, which = max(macs)
         log(f"note: on macOS the zip needs macOS >= {need[0]}.{need[1]} (because of {which})")

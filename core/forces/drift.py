@@ -39,6 +39,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..threads import worker_count
 from . import ForceInputError
 
 __all__ = ["FlowLines", "nearest_points_on_segments", "line_potential", "nearest_lines", "drift_force",
@@ -123,7 +124,7 @@ class FlowLines:
         the lines of the ``k`` nearest samples)."""
         q = np.asarray(q, np.float64)
         kk = int(min(k, self.tree.n))
-        _, idx = self.tree.query(q, k=kk)
+        _, idx = self.tree.query(q, k=kk, workers=worker_count())
         cand = self.sample_line[np.asarray(idx).reshape(len(q), kk)]
         qq = np.repeat(q, kk, axis=0)
         c = cand.ravel()

@@ -67,6 +67,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..threads import map_threads
 from . import ForceInputError, View
 
 __all__ = ["TextureStats", "tangent_frames", "patch_offsets", "sample_patches",
@@ -433,23 +434,28 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     Q = np.zeros(n)
     normals = np.asarray(normals, np.float64)
     frames = tangent_frames(normals)
-    kept = []
-    for c, view in enumerate(views):
+
+    def one_view(c):
+        view = views[c]
         idx = np.flatnonzero(visible[:, c])
         if min_cos is not None and len(idx):
             to_cam = view.camera.center - V[idx]
             cos = np.einsum("ij,ij->i", normals[idx], to_cam) / np.linalg.norm(to_cam, axis=1)
             idx = idx[cos >= min_cos]
         if len(idx) == 0:
-            continue
+            return None
         p, dc, dr, r, J, ok = _patch_values_and_jacobian(V, normals, view, idx, spacing, size,
                                                          normalize, frames)
         if not ok.all():
             idx, p, dc, dr, r, J = idx[ok], p[ok], dc[ok], dr[ok], r[ok], J[ok]
+        return idx, p, dc, dr, r, J
+
+    # cameras in parallel, summed in camera order (the result does not depend on the threads)
+    kept = [k for k in map_threads(one_view, range(len(views))) if k is not None]
+    for idx, p, dc, dr, r, J in kept:
         count[idx] += 1
         S[idx] += p
         Q[idx] += np.einsum("ij,ij->i", p, p, dtype=np.float64)
-        kept.append((idx, p, dc, dr, r, J))
     E = TextureStats(count, S, Q).energy(reference)
     N, St = count, S
     if reference is not None:
