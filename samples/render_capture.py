@@ -23,6 +23,12 @@ Output folder::
                                       int32, uv (m,3,2) float32 per corner, part (n,) int32,
                                       part_names, height (float)
     render.json                       preset, size, settings, timings (not read by the loader)
+    render.partial.json               while rendering only: the digest of the spec
+
+An interrupted render (Ctrl-C, a killed job) resumes: when ``render.partial.json`` holds the
+same digest (preset, size, samples, geometry, texture, cameras), views whose image and mask
+are both on disk are kept and only the rest are rendered (``render.json`` counts them as
+``resumed_views``). Each PNG is written under a temporary name and renamed, the mask last.
 
 Choices: Cycles with a fixed seed and OIDN denoising so reruns are reproducible and PNGs
 compress; the "Standard" view transform so texture colours reach the images unchanged;
@@ -34,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -150,10 +157,29 @@ def _save_render(tmp_png: Path, image_path: Path, mask_path: Path):
     # PNG holds straight alpha: composite over black so edges are antialiased like a photo
     rgb = np.round(bgra[..., :3].astype(np.float32) * a).astype(np.uint8)
     mask = np.where(bgra[..., 3] > 127, 255, 0).astype(np.uint8)
-    image_path.parent.mkdir(parents=True, exist_ok=True)
-    mask_path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(image_path), rgb, [cv2.IMWRITE_PNG_COMPRESSION, 9])
-    cv2.imwrite(str(mask_path), mask, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    # written under temporary names and renamed, the mask last: a view whose mask exists is
+    # complete (what resuming an interrupted render relies on)
+    for path, img in ((image_path, rgb), (mask_path, mask)):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".part.png")
+        if not cv2.imwrite(str(tmp), img, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+            raise RuntimeError(f"{tmp}: could not write the render")
+        os.replace(tmp, path)
+
+
+def _signature(spec: "Spec", name: str, size: str) -> str:
+    """Digest of everything that decides the pixels of a capture (to resume a render only
+    into views rendered with the same settings)."""
+    import hashlib
+
+    h = hashlib.sha256(f"{FORMAT_VERSION}|{name}|{size}|{int(spec.samples)}".encode())
+    for a in (spec.vertices, spec.faces, spec.uv, spec.texture, np.asarray(spec.frames)):
+        h.update(np.ascontiguousarray(a).tobytes())
+    for c in spec.rig:
+        h.update(f"{c.name}|{c.width}x{c.height}".encode())
+        for a in (c.K, c.R, c.t, c.dist):
+            h.update(np.ascontiguousarray(a, np.float64).tobytes())
+    return h.hexdigest()
 
 
 def render_spec(spec: Spec, out, name: str = "capture", size: str = "small", log=print) -> dict:
@@ -174,10 +200,18 @@ def render_spec(spec: Spec, out, name: str = "capture", size: str = "small", log
     T, n = spec.vertices.shape[:2]
     if spec.faces.max() >= n or spec.uv.shape != (len(spec.faces), 3, 2):
         raise ValueError(f"preset {name!r}: faces/uv do not match {n} vertices")
-    for sub in ("images", "masks"):
-        if (out / sub).exists():
-            shutil.rmtree(out / sub)
+    # An interrupted render of the same spec resumes: its finished views are kept.
+    sig = _signature(spec, name, size)
+    partial = out / "render.partial.json"
+    resume = partial.exists() and json.loads(partial.read_text()).get("signature") == sig
+    if not resume:
+        for sub in ("images", "masks"):
+            if (out / sub).exists():
+                shutil.rmtree(out / sub)
+    (out / "render.json").unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
+    partial.write_text(json.dumps({"signature": sig, "preset": name, "size": size}) + "\n")
+    skipped = 0
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="emc_render_") as td:
         td = Path(td)
@@ -194,10 +228,14 @@ def render_spec(spec: Spec, out, name: str = "capture", size: str = "small", log
             mesh.vertices.foreach_set("co", spec.vertices[fi].astype(np.float32).ravel())
             mesh.update()
             for cam, obj in zip(spec.rig, cam_objs):
+                image_path = out / "images" / cam.name / f"{int(frame):04d}.png"
+                mask_path = out / "masks" / cam.name / f"{int(frame):04d}.png"
+                if resume and image_path.exists() and mask_path.exists():
+                    skipped += 1
+                    continue
                 apply_camera_render_settings(scene, obj)
                 bpy.ops.render.render(write_still=True)
-                _save_render(tmp_png, out / "images" / cam.name / f"{int(frame):04d}.png",
-                             out / "masks" / cam.name / f"{int(frame):04d}.png")
+                _save_render(tmp_png, image_path, mask_path)
             per_frame.append(time.perf_counter() - t0)
             log(f"  frame {int(frame)}: {len(spec.rig)} cameras in {per_frame[-1]:.1f} s")
     write_opencv(spec.rig, out / "calibration.yaml")
@@ -224,10 +262,12 @@ def render_spec(spec: Spec, out, name: str = "capture", size: str = "small", log
         "samples": int(spec.samples), "denoiser": scene.cycles.denoiser if scene.cycles.use_denoising else None,
         "blender": bpy.app.version_string, "threads": scene.render.threads,
         "setup_seconds": round(t_setup, 2), "render_seconds": round(sum(per_frame), 2),
-        "seconds_per_image": round(sum(per_frame) / (len(spec.frames) * len(spec.rig)), 3),
+        "seconds_per_image": round(sum(per_frame) / max(1, len(spec.frames) * len(spec.rig) - skipped), 3),
         "notes": " ".join((spec.notes or "").split()),
+        "resumed_views": skipped,
     }
     (out / "render.json").write_text(json.dumps(info, indent=2) + "\n")
+    partial.unlink(missing_ok=True)
     return info
 
 
