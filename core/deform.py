@@ -41,6 +41,20 @@ their vertices undone (and those vertices' velocities zeroed), repeated until no
 (at most ``fold_passes`` times). This is a constraint on the integrator, not a seventh force:
 it only ever withholds motion. ``fold_angle = 180`` turns it off.
 
+Contact guard: the paper keeps surfaces apart with F_i (locally) and F_r (among vertices no
+camera sees), but where two sheets meet in view of the cameras (legs that touch, a sleeve
+against the body) neither applies: our C_v counts a vertex as seen when it is within the depth
+tolerance of the front surface, so the vertices of a contact are not in V_empty. Every
+``collision_every`` (5) iterations and after the last one, the mesh is tested for intersecting
+face pairs (:func:`core.mesh.intersecting_pairs`, faces sharing a vertex excluded); the
+vertices of intersecting faces and their ``collision_rings`` (1) ring go back to where they
+were at the last intersection-free test, with zero velocity, until no pair is left (after
+``collision_passes`` (8) rounds every vertex goes back). Since each test starts from an
+intersection-free state (the initial mesh of a frame), the result of every frame is
+intersection-free by induction. Like the fold guard it only withholds motion: colliding parts
+stop at the contact. ``collision_every = 0`` turns it off; when the starting mesh itself
+intersects (a user template), the guard is off for that deformation and says so in the result.
+
 Refresh: visibility C_v, contour generators and V_empty are recomputed every ``refresh_every``
 (5) iterations (rendering the mesh is the most expensive step), vertex normals at every
 iteration.
@@ -96,6 +110,9 @@ class IntegratorSettings:
     tol_percentile: float = 99.0
     fold_angle: float = 90.0
     fold_passes: int = 4
+    collision_every: int = 5
+    collision_rings: int = 1
+    collision_passes: int = 8
 
 
 @dataclass
@@ -300,6 +317,7 @@ class DeformResult:
     state: MeshState | None = None
     seconds: float = 0.0
     timings: dict = field(default_factory=dict)           # name -> total seconds
+    contacts: dict = field(default_factory=dict)          # the contact guard's counts
 
 
 def _undo_folds(V, Vn, u, F, cos_max, passes):
@@ -319,6 +337,56 @@ def _undo_folds(V, Vn, u, F, cos_max, passes):
         u = u.copy()
         u[idx] = 0.0
     return Vn, u
+
+
+class _ContactGuard:
+    """The contact guard of the module docstring: keeps the mesh free of intersecting faces."""
+
+    def __init__(self, V, F, settings: IntegratorSettings):
+        from .mesh import intersecting_pairs, vertex_adjacency
+
+        self.F = F
+        self.s = settings
+        self._pairs = intersecting_pairs
+        self.stats = {"checks": 0, "intersecting_pairs_found": 0, "vertices_held": 0,
+                      "full_reverts": 0, "seconds": 0.0}
+        t0 = time.perf_counter()
+        start = len(intersecting_pairs(V, F))
+        self.enabled = settings.collision_every > 0 and start == 0
+        if settings.collision_every > 0 and start:
+            self.stats["off"] = f"the starting mesh has {start} intersecting face pairs"
+        self.clean = np.array(V, dtype=np.float64)
+        self._A = vertex_adjacency(F, len(V)).tocsr() if self.enabled else None
+        self.stats["seconds"] += time.perf_counter() - t0
+
+    def __call__(self, V, u):
+        """``(V, u)`` with colliding vertices sent back to the last clean state."""
+        if not self.enabled:
+            return V, u
+        t0 = time.perf_counter()
+        self.stats["checks"] += 1
+        held = np.zeros(len(V), bool)
+        for k in range(max(1, int(self.s.collision_passes)) + 1):
+            P = self._pairs(V, self.F)
+            if len(P) == 0:
+                break
+            if k == 0:
+                self.stats["intersecting_pairs_found"] += int(len(P))
+            if k == self.s.collision_passes:          # last resort: the whole step back
+                held[:] = True
+                self.stats["full_reverts"] += 1
+            else:
+                grow = np.zeros(len(V), bool)
+                grow[np.unique(self.F[P].ravel())] = True
+                for _ in range(int(self.s.collision_rings)):
+                    grow |= (self._A @ grow.astype(np.int8)) > 0
+                held |= grow
+            V = np.where(held[:, None], self.clean, V)
+            u = np.where(held[:, None], 0.0, u)
+        self.stats["vertices_held"] += int(held.sum())
+        self.clean = V.copy()
+        self.stats["seconds"] += time.perf_counter() - t0
+        return V, u
 
 
 def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
@@ -359,8 +427,11 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
     state = None
     quiet = 0
     result = DeformResult(V, 0, False)
+    guard = _ContactGuard(V, model.F, s)
     raw, extra = {}, {}
     for it in range(int(s.max_iterations)):
+        if it and s.collision_every > 0 and it % s.collision_every == 0:
+            V, u = guard(V, u)
         if state is None or it % max(1, s.refresh_every) == 0:
             state = model.refresh(V)
         raw, extra = model.forces(V, state)
@@ -402,7 +473,9 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
         if quiet >= s.patience:
             result.converged = True
             break
+    V, u = guard(V, u)
     result.V = V
+    result.contacts = guard.stats
     result.force_means = {k: float(np.linalg.norm(f, axis=1).mean()) for k, f in raw.items()}
     result.extras = extra
     result.state = state

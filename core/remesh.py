@@ -103,9 +103,10 @@ def edge_length_cv(V, F) -> float:
     """Coefficient of variation (std / mean) of a mesh's edge lengths."""
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
-    he = np.stack([F, np.roll(F, -1, axis=1)], axis=2).reshape(-1, 2)
-    he = np.unique(np.sort(he, axis=1), axis=0)
-    L = np.linalg.norm(V[he[:, 0]] - V[he[:, 1]], axis=1)
+    a, b = F.ravel(), np.roll(F, -1, axis=1).ravel()
+    n = np.int64(len(V))
+    key = np.unique(np.minimum(a, b) * n + np.maximum(a, b))   # each edge once (1-D, fast)
+    L = np.linalg.norm(V[key // n] - V[key % n], axis=1)
     return float(L.std() / L.mean())
 
 

@@ -350,6 +350,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
             "rigid_clusters": n_clusters,
             "textured_vertices": int(leader.counts[-1]) if leader is not None and leader.counts else 0,
             "repulsion_pairs": int(res.extras.get("repulsion_pairs", 0) or 0),
+            "contact_guard": res.contacts,
             "cameras": [c.name for c in frame.cameras],
             "silhouette_iou": _frame_iou(res.V, F, frame, settings.iou_supersample)}
     diag["self_intersections"] = int(self_intersection_count(res.V, F))

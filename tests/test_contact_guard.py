@@ -1,0 +1,57 @@
+"""The integrator's contact guard (core.deform): colliding sheets stop at the contact."""
+import numpy as np
+
+from elastic_mesh_capture.core.deform import IntegratorSettings, deform
+from elastic_mesh_capture.core.forces import ForceWeights
+from elastic_mesh_capture.core.mesh import edges, icosphere, self_intersections
+
+
+class PushTogether:
+    """A stand-in force model: the drift force pulls two unit spheres through each other
+    (each towards the other's centre), nothing holds them apart."""
+
+    def __init__(self, V, F, half):
+        self.F = F
+        self.edges = edges(F)
+        self.edge_length = float(np.linalg.norm(V[self.edges[:, 1]] - V[self.edges[:, 0]], axis=1).mean())
+        self.weights = ForceWeights(0, 0, 0, 1.0, 0, 0)
+        self.timings = {}
+        self.dir = np.where(np.arange(len(V))[:, None] < half, 1.0, -1.0) * np.array([1.0, 0, 0])
+
+    def refresh(self, V):
+        return None
+
+    def forces(self, V, state):
+        return {"drift": self.dir.copy()}, {}
+
+
+def two_spheres(gap=0.3):
+    V1, F1 = icosphere(3)
+    V = np.vstack([V1 - [1 + gap / 2, 0, 0], V1 + [1 + gap / 2, 0, 0]])
+    F = np.vstack([F1, F1 + len(V1)]).astype(np.int32)
+    return V, F, len(V1)
+
+
+def test_sheets_pushed_together_stop_at_contact_with_no_intersections():
+    V, F, half = two_spheres()
+    model = PushTogether(V, F, half)
+    s = IntegratorSettings(max_iterations=15, tol=0.0, fold_angle=180.0, divergence_travel=10.0)
+    free = deform(V, model, IntegratorSettings(**{**s.__dict__, "collision_every": 0}))
+    assert self_intersections(free.V, F) > 100, "without the guard the spheres pass through each other"
+    res = deform(V, model, s)
+    assert self_intersections(res.V, F) == 0
+    c = res.contacts
+    assert c["intersecting_pairs_found"] > 0 and c["vertices_held"] > 0 and c["checks"] == 3
+    # they did move until they touched: the gap closed to under two edge lengths
+    gap = res.V[half:, 0].min() - res.V[:half, 0].max()
+    assert gap < 2 * model.edge_length
+    # vertices far from the contact moved as far as the free run
+    back = np.argmin(V[:half, 0])
+    assert np.allclose(res.V[back], free.V[back])
+
+
+def test_guard_is_off_and_says_why_when_the_start_intersects():
+    V, F, half = two_spheres(gap=-0.2)               # overlapping from the start
+    model = PushTogether(V, F, half)
+    res = deform(V, model, IntegratorSettings(max_iterations=3, tol=0.0, fold_angle=180.0))
+    assert "starting mesh has" in res.contacts["off"] and res.contacts["checks"] == 0
