@@ -123,3 +123,18 @@ def test_components_below_counts_legs():
     F2 = np.vstack([F, F + len(V)]).astype(np.int32)
     assert bench.components_below(V2, F2, 1.0) == 2
     assert bench.components_below(V2, F2, -1.0) == 0
+
+
+def test_speed_report_judges_each_vertex_count_against_its_target():
+    def run(nv, secs, mem):
+        return {"vertices": nv, "requested_vertices": nv, "cameras": 15, "resolution": [1024, 768],
+                "frames": 3, "initial_seconds": 20.0, "seconds_per_frame": secs,
+                "seconds_per_frame_median": float(np.median(secs)), "peak_memory_mb": mem,
+                "target_seconds": bench.SPEED_TARGETS[nv], "stage_seconds_median": {"deform": 1.0}}
+
+    r = _results()
+    r["speed"] = {"runs": [run(15000, [2.5, 2.9], 900.0), run(35000, [12.0, 11.0], 5000.0)]}
+    md = bench.build_report(r)
+    assert "**2.7 s per tracked frame** (median; frames 2.5, 2.9) -> **PASS** (target <= 3 s)" in md
+    assert "**11.5 s per tracked frame** (median; frames 12.0, 11.0) -> **FAIL** (target <= 10 s)" in md
+    assert "peak memory 900 MiB -> **PASS**" in md and "peak memory 5000 MiB -> **FAIL**" in md

@@ -567,6 +567,10 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
     return out
 
 
+#: Issue 4's per-frame targets (seconds) by vertex count, 15 cameras at 1024x768.
+SPEED_TARGETS = {15000: 3.0, 35000: 10.0}
+
+
 def bench_speed(args, settings, log=print) -> dict:
     """Seconds per frame on the ``scale`` capture (35k vertices, 15 cameras 1024x768), in a
     subprocess so that its peak memory is the tracker's alone."""
@@ -579,13 +583,19 @@ def bench_speed(args, settings, log=print) -> dict:
     if not (folder / "render.json").exists():
         return {"skipped": f"the scale capture is not rendered ({folder}); render it with "
                            "`.venv/bin/python samples/render_capture.py scale --size full`"}
-    log("[speed] scale capture (subprocess)")
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--speed-worker", str(folder),
-           "--vertices", str(args.speed_vertices), "--speed-frames", str(args.speed_frames)]
-    p = subprocess.run(cmd, capture_output=True, text=True)
-    if p.returncode != 0:
-        return {"skipped": f"speed worker failed: {p.stderr[-2000:]}"}
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    runs = []
+    for nv in args.speed_vertices:
+        log(f"[speed] scale capture at {nv} vertices (subprocess)")
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--speed-worker", str(folder),
+               "--speed-vertices", str(nv), "--speed-frames", str(args.speed_frames)]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        if p.returncode != 0:
+            return {"skipped": f"speed worker ({nv} vertices) failed: {p.stderr[-2000:]}"}
+        r = json.loads(p.stdout.strip().splitlines()[-1])
+        r["requested_vertices"] = int(nv)
+        r["target_seconds"] = SPEED_TARGETS.get(int(nv))
+        runs.append(r)
+    return {"runs": runs}
 
 
 def speed_worker(folder, vertices: int, frames: int) -> dict:
@@ -838,16 +848,21 @@ def build_report(results: dict) -> str:
         L += ["", _section_run(tf), ""]
     sp = results.get("speed")
     if sp:
-        L += ["## Speed (scale capture: ~35,000 vertices, 15 cameras at 1024x768)", "", _section_run(sp), ""]
+        L += ["## Speed (scale capture: 15 cameras at 1024x768)", "", _section_run(sp), ""]
         if "skipped" in sp:
             L += [f"Skipped: {sp['skipped']}", ""]
-        else:
-            L += [f"{sp['vertices']} vertices, {sp['cameras']} cameras at {sp['resolution'][0]}x"
-                  f"{sp['resolution'][1]}, {sp['frames']} frames: initial mesh {sp['initial_seconds']:.1f} s, "
-                  f"**{sp['seconds_per_frame_median']:.1f} s per frame** (median over the tracked frames; "
-                  f"target <= 10 s), peak memory {sp['peak_memory_mb']:.0f} MiB (target < 4096).", "",
-                  "| stage | median s / frame |", "|---|---|"]
-            L += [f"| {k} | {v:.3f} |" for k, v in sorted(sp["stage_seconds_median"].items(), key=lambda kv: -kv[1])]
+        for r in sp.get("runs", [sp] if "vertices" in sp else []):
+            target = r.get("target_seconds")
+            verdict = "" if target is None else (
+                f" -> **{'PASS' if r['seconds_per_frame_median'] <= target else 'FAIL'}** (target <= {target:g} s)")
+            L += [f"{r['vertices']} vertices, {r['cameras']} cameras at {r['resolution'][0]}x"
+                  f"{r['resolution'][1]}, {r['frames']} frames (each tracked frame in one process, the "
+                  f"first is the initial mesh): initial mesh {r['initial_seconds']:.1f} s, "
+                  f"**{r['seconds_per_frame_median']:.1f} s per tracked frame** (median; frames "
+                  f"{', '.join(f'{x:.1f}' for x in r['seconds_per_frame'])}){verdict}; peak memory "
+                  f"{r['peak_memory_mb']:.0f} MiB -> **{'PASS' if r['peak_memory_mb'] < 4096 else 'FAIL'}** "
+                  "(< 4096 MiB).", "", "| stage | median s / frame |", "|---|---|"]
+            L += [f"| {k} | {v:.3f} |" for k, v in sorted(r["stage_seconds_median"].items(), key=lambda kv: -kv[1])]
             L += [""]
     return "\n".join(L) + "\n"
 
@@ -946,7 +961,8 @@ def main(argv=None) -> int:
     ap.add_argument("--nricp-iterations", type=int, default=5)
     ap.add_argument("--repeat", type=int, default=3, help="repeats of the cheap timings (median)")
     ap.add_argument("--repeat-heavy", type=int, default=2, help="repeats of the hull + initial mesh timing")
-    ap.add_argument("--speed-vertices", type=int, default=35000)
+    ap.add_argument("--speed-vertices", type=int, nargs="+", default=[15000, 35000],
+                    help="vertex counts of the speed benchmark (default 15000 35000)")
     ap.add_argument("--speed-frames", type=int, default=4)
     ap.add_argument("--skip-nricp", action="store_true")
     ap.add_argument("--skip-ablations", action="store_true")
@@ -964,7 +980,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     load_package()
     if args.speed_worker:
-        print(json.dumps(_jsonable(speed_worker(args.speed_worker, args.speed_vertices, args.speed_frames))))
+        print(json.dumps(_jsonable(speed_worker(args.speed_worker, args.speed_vertices[0], args.speed_frames))))
         return 0
     from elastic_mesh_capture.core.tracker import TrackerSettings
 
