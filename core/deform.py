@@ -219,7 +219,7 @@ class ForceModel:
         noisy from vertex to vertex; left as is it crumples the mesh locally (neighbouring
         rings interpenetrate). Averaging over the 1-ring widens the force's support to about
         the size of the patches of neighbouring vertices, which is the scale the texture can
-        resolve anyway. Measured in BENCHMARKS.md (``photometric_smoothing``).
+        resolve anyway. Measured in BENCHMARKS.md (ablation row "no F_e smoothing").
         """
         if self._ring_mean is None:
             import scipy.sparse as sp

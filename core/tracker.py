@@ -82,7 +82,11 @@ class TrackerSettings:
     # tol 0.03 edge lengths: on the sample the 99th-percentile step of a frame's deformation
     # settles at a noise floor of 0.02-0.025 edge lengths (F_e against F_i), so the integrator's
     # default 0.01 would never be reached and every frame would run to max_iterations.
-    integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=80, tol=0.03))
+    # max_iterations 40: frames rarely meet the tolerance, and on the small sample and kimono
+    # captures 40 iterations tracked as well as 80 (worst-frame drift within 0.05 % of the
+    # height, minimum IoU within 0.01; the ablation row "80 iterations" in BENCHMARKS.md) at
+    # half the cost.
+    integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=40, tol=0.03))
     initial_integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=150))
     vertices: int = 5000                 # frame-0 mesh vertex count (visual hull remeshed)
     hull_resolution: int = 96            # voxels along the hull's longest side
@@ -103,8 +107,8 @@ class TrackerSettings:
     photometric_smoothing: int = 2       # 1-ring averaging passes on F_e (core.deform.ForceModel)
     # Mean edge lengths around a flow line's end where F_d is zero (core.forces.drift). The
     # geometric motion flow is uncertain along the surface by about half the motion; with no
-    # dead zone its error is what the mesh drifts by. Measured on the sample (BENCHMARKS.md,
-    # ablation "drift_dead_zone=0"): 1 edge length lets F_e place vertices within that
+    # dead zone its error is what the mesh drifts by. Measured in BENCHMARKS.md (ablation row
+    # "drift dead zone 0"): 1 edge length lets F_e place vertices within that
     # uncertainty while F_d still guides motions larger than an edge.
     drift_dead_zone: float = 1.0
 

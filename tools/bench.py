@@ -442,21 +442,31 @@ def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print
         variants[f"{k} = 0"] = dataclasses.replace(
             settings, weights=dataclasses.replace(settings.weights, **{k: 0.0}))
     variants["Eq. (14) off"] = dataclasses.replace(settings, texture_propagation=False)
+    # the choices the paper leaves open (docs/method.md), each undone in turn
+    variants["drift dead zone 0"] = dataclasses.replace(settings, drift_dead_zone=0.0)
+    variants["no F_e smoothing"] = dataclasses.replace(settings, photometric_smoothing=0)
+    variants["no contact guard"] = dataclasses.replace(
+        settings, integrator=dataclasses.replace(settings.integrator, collision_every=0))
+    variants["80 iterations"] = dataclasses.replace(
+        settings, integrator=dataclasses.replace(settings.integrator, max_iterations=80))
     t0 = time.perf_counter()
     rows = {}
     for name, st in variants.items():
         if st is None:
             Vs = full_run["V"][:n]
             err = None
+            secs = full_run.get("seconds", [])[1:n]
         else:
             log(f"[ablation {data.name}] {name}")
             run = run_tracker(data, frames, st, resume=resume, log=log)
             Vs, err = run["V"], run["error"]
+            secs = run["seconds"][1:]
         pf = [frame_metrics(V, F, data, f, full_run["binding"]) for f, V in zip(frames, Vs)]
         tex = texture_errors(Vs, F, data, frames[: len(Vs)]) if len(Vs) > 1 else []
         rows[name] = summarize_method(pf[1:] if len(pf) > 1 else pf, {
             "texture_error": float(np.mean(tex)) if tex else float("nan"),
             "frames_done": len(Vs), "error": err,
+            "seconds_per_frame_median": float(np.median(secs)) if len(secs) else float("nan"),
             "drift_per_frame": [d["drift_mean"] for d in pf],
             "iou_per_frame": [d["iou_min"] for d in pf]})
     return {"capture": data.name, "frames": [int(f) for f in frames], "variants": rows,
@@ -710,13 +720,14 @@ def legs_table(legs: dict, height: float) -> list[str]:
 
 
 def ablation_table(ab: dict) -> list[str]:
-    L = ["| variant | drift mean | drift max | IoU min | silhouette error (1 - IoU) | texture error (MSE, 256 levels) | self-int. | frames done |",
-         "|---|---|---|---|---|---|---|---|"]
+    L = ["| variant | drift mean | drift max | IoU min | silhouette error (1 - IoU) | texture error (MSE, 256 levels) | self-int. | frames done | s / frame |",
+         "|---|---|---|---|---|---|---|---|---|"]
     for name, s in ab["variants"].items():
         L.append(f"| {name} | {_pct(s.get('drift_mean_mean'))} | {_pct(s.get('drift_max_worst'))} | "
                  f"{_num(s.get('iou_min'), '{:.4f}')} | {_pct(s.get('silhouette_error'), 3)} | "
                  f"{_num(s.get('texture_error'), '{:.2f}')} | {_num(s.get('self_intersections_max'))} | "
-                 f"{s.get('frames_done')}" + (" (stopped)" if isinstance(s.get("error"), str) else "") + " |")
+                 f"{s.get('frames_done')}" + (" (stopped)" if isinstance(s.get("error"), str) else "")
+                 + f" | {_num(s.get('seconds_per_frame_median'), '{:.1f}')} |")
     return L
 
 
