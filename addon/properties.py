@@ -108,7 +108,7 @@ class EMC_PG_initial(bpy.types.PropertyGroup):
         name="Iterations",
         description="Maximum iterations of the intra-frame deformation (F_e, F_s, F_i) that "
                     "fits the mesh to the first frame",
-        default=150, min=1, soft_max=1000)
+        default=60, min=1, soft_max=1000)
     texture_size: IntProperty(
         name="Texture Size",
         description="Side in texels of the texture baked from the cameras (0: no texture)",
@@ -135,7 +135,7 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
     max_iterations: IntProperty(
         name="Iterations",
         description="Maximum deformation iterations per frame (it stops earlier at equilibrium)",
-        default=80, min=1, soft_max=1000)
+        default=40, min=1, soft_max=1000)
     visibility_scale: FloatProperty(
         name="Visibility Scale",
         description="Depth maps for the visibility test at this fraction of the image size "

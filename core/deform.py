@@ -76,7 +76,7 @@ from .forces.silhouette import silhouette_force
 from .forces.smoothness import Springs, scale_free_rest, smoothness_force, springs_for_mesh
 from .mesh import edges as mesh_edges
 from .mesh import vertex_normals
-from .threads import map_threads
+from .threads import blas_threads, map_threads
 
 __all__ = ["DivergenceError", "IntegratorSettings", "MeshState", "ForceModel", "DeformResult",
            "deform"]
@@ -413,7 +413,16 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
     Raises
     ------
     DivergenceError
+
+    Notes
+    -----
+    Runs with the BLAS libraries limited to one thread (:func:`core.threads.blas_threads`).
     """
+    with blas_threads():
+        return _deform(V, model, settings, force_hook, callback)
+
+
+def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     s = settings or IntegratorSettings()
     V = np.array(V, dtype=np.float64)
     V_start = V.copy()

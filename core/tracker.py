@@ -87,7 +87,10 @@ class TrackerSettings:
     # height, minimum IoU within 0.01; the ablation row "80 iterations" in BENCHMARKS.md) at
     # half the cost.
     integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=40, tol=0.03))
-    initial_integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=150))
+    # 60 iterations for the intra-frame deformation of frame 0: on the small captures it never
+    # met the tolerance within 150 either, and the mesh after 60 was as close to the ground
+    # truth (BENCHMARKS.md, issue 3: the sample's frame-0 mesh at 60 and at 150 iterations).
+    initial_integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=60))
     vertices: int = 5000                 # frame-0 mesh vertex count (visual hull remeshed)
     hull_resolution: int = 96            # voxels along the hull's longest side
     hull_tolerance: int = 0              # cameras that may reject a hull voxel (bad masks)

@@ -527,7 +527,19 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
         V0, F0 = sample_run["V"][0], sample_run["F"]
         Vgt = sample.gt(f0)
         rows = {}
-        for name, (V, F) in (("raw visual hull", (Vh, Fh)), ("frame-0 mesh", (V0, F0))):
+        # the iteration cap of the intra-frame deformation is a choice: the default against 150
+        import dataclasses
+
+        from elastic_mesh_capture.core.tracker import initial_state
+
+        long_its = 150
+        st_long = dataclasses.replace(settings, initial_integrator=dataclasses.replace(
+            settings.initial_integrator, max_iterations=long_its))
+        V150, F150, _ = initial_state(fr, st_long)
+        meshes = (("raw visual hull", (Vh, Fh)),
+                  (f"frame-0 mesh ({settings.initial_integrator.max_iterations} iterations, default)", (V0, F0)),
+                  (f"frame-0 mesh ({long_its} iterations)", (V150, F150)))
+        for name, (V, F) in meshes:
             sd = surface_distance(V, F, Vgt, sample.F_gt)
             vis = visible_vertices(V, F, fr.cameras, scale=settings.visibility_scale)
             e = float(edge_lengths(V, F).mean())
@@ -826,7 +838,8 @@ def build_report(results: dict) -> str:
             for k, r in i3["sample_frame0"].items():
                 L.append(f"| {k} | {r['vertices']} | {_pct(r['sd'], 3)} | {_pct(r['sd_ab'], 3)}, "
                          f"{_pct(r['sd_ba'], 3)} | {_pct(r['sd_visible'], 3)} | {r['E_e_sum']:.1f} | {r['E_e_mean']:.4f} |")
-            r0, r1 = i3["sample_frame0"]["raw visual hull"], i3["sample_frame0"]["frame-0 mesh"]
+            r0 = i3["sample_frame0"]["raw visual hull"]
+            r1 = next(v for k, v in i3["sample_frame0"].items() if k.startswith("frame-0 mesh"))
             L += ["", f"- frame-0 mesh two-sided distance < 0.5 % of height: {_pct(r1['sd'], 3)} -> "
                   f"**{'PASS' if r1['sd'] < 0.005 else 'FAIL'}**",
                   f"- its summed E_e lower than the raw hull's: {r1['E_e_sum']:.1f} vs {r0['E_e_sum']:.1f} "
