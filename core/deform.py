@@ -203,6 +203,7 @@ class ForceModel:
         self.scale_free_springs = bool(scale_free_springs)
         self._rings = None
         self._topology = None
+        self._lines, self._lines_state = None, None
         self.timings: dict[str, list] = {}
         w = self.weights.as_dict()
         if w["drift"] and flow is None:
@@ -285,9 +286,16 @@ class ForceModel:
             self._time("smoothness", t0)
         if w["drift"]:
             t0 = time.perf_counter()
-            out["drift"], extra["drift_lines"] = drift_force(V, self.flow[0], self.flow[1], form=self.drift_form,
-                                                             dead_zone=self.drift_dead_zone,
-                                                             flow_lines=self._flow_lines)
+            # each vertex's nearest flow line l_v is searched again when the mesh state is
+            # refreshed (every refresh_every iterations): a vertex moves at most half an edge
+            # per iteration, the lines are about a vertex spacing apart, and the search is a
+            # quarter of F_d's cost at 15k vertices
+            lines = self._lines if self._lines_state is state else None
+            out["drift"], lines = drift_force(V, self.flow[0], self.flow[1], form=self.drift_form,
+                                              dead_zone=self.drift_dead_zone,
+                                              flow_lines=self._flow_lines, lines=lines)
+            self._lines, self._lines_state = lines, state
+            extra["drift_lines"] = lines
             self._time("drift", t0)
         if w["inertia"]:
             t0 = time.perf_counter()
@@ -449,7 +457,9 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
             raise DivergenceError(it, "non-finite values in the raw force(s) " + ", ".join(bad), V)
         Ft = total_force(raw, model.weights, norm) if raw else np.zeros_like(V)
         if force_hook is not None:
+            t0 = time.perf_counter()
             Ft = force_hook(V, Ft, raw, state, extra)
+            model._time("force_hook", t0)
         u = s.momentum * u + (s.step * e) * Ft
         mag = np.linalg.norm(u, axis=1)
         cap = s.max_step * e
@@ -485,6 +495,7 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     V, u = guard(V, u)
     result.V = V
     result.contacts = guard.stats
+    model.timings["contact_guard"] = [guard.stats["seconds"]]
     result.force_means = {k: float(np.linalg.norm(f, axis=1).mean()) for k, f in raw.items()}
     result.extras = extra
     result.state = state
