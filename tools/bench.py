@@ -1,8 +1,9 @@
 """The ground-truth benchmark (issue 6): the tracker and its baselines on rendered captures.
 
-For each capture (default: the committed small ones, ``samples/sample``, ``samples/kimono``,
-``samples/crossing``; ``--full``: the full-size ones from ``samples/render_capture.ensure_capture``)
-it runs, side by side and on the same frames:
+For each capture (default: ``sample``, ``kimono``, ``crossing``, at full size where the preset
+has one, rendered on demand into the cache by ``samples/render_capture.ensure_capture``; the
+sample has only its committed small size; ``--small``: the committed small ones under
+``samples/``) it runs, side by side and on the same frames:
 
 * ``tracker``: :func:`core.tracker.track` with the full model (frames streamed from disk by
   :class:`core.observations.FrameLoader`);
@@ -35,9 +36,9 @@ truth's own depth maps) to the evaluated mesh (completeness). ``sd`` is their me
 
 Usage::
 
-    ./emc bench                                   # small committed captures, everything
+    ./emc bench                                   # everything, full-size captures (sample: small)
     ./emc bench --captures kimono,crossing        # a subset (other sections kept from results.json)
-    ./emc bench --full                            # full-size captures from the cache
+    ./emc bench --small                           # the committed small captures
     .venv/bin/python tools/bench.py --help
 """
 from __future__ import annotations
@@ -392,7 +393,11 @@ def bench_capture(data: CaptureData, settings, args, log=print) -> tuple[dict, d
         methods["nricp"] = {"frames": nr, "summary": summarize_method(nr, {
             "topology_constant": True, "texture_error": float(np.mean(ntex)),
             "seconds_per_frame_median": float(np.median(nsecs[1:]))})}
-    out = {"name": data.name, "folder": str(data.folder), "height": data.height,
+    render = {}
+    if (data.folder / "render.json").exists():
+        info = json.loads((data.folder / "render.json").read_text())
+        render = {k: info.get(k) for k in ("size", "samples", "denoiser", "blender")}
+    out = {"name": data.name, "folder": str(data.folder), "height": data.height, "render": render,
            "cameras": len(data.rig), "resolution": [data.rig[0].width, data.rig[0].height],
            "gt_vertices": int(data.V_gt.shape[1]), "frames": [int(f) for f in frames],
            "gt_motion": gt_motion(data, frames), "methods": methods,
@@ -789,7 +794,10 @@ def build_report(results: dict) -> str:
               f"{cap['frames'][0]}-{cap['frames'][-1]} ({len(cap['frames'])}), subject height "
               f"{cap['height']:.3f}, ground truth {cap['gt_vertices']} vertices; ground-truth motion per "
               f"frame: mean {_pct(cap['gt_motion']['mean'])}, max {_pct(cap['gt_motion']['max'])} of the "
-              f"height. Tracker mesh: {cap['methods']['tracker']['summary'].get('vertices')} vertices.",
+              f"height. Tracker mesh: {cap['methods']['tracker']['summary'].get('vertices')} vertices."
+              + (f" Rendered ({cap['render'].get('size')} size) with Cycles {cap['render'].get('blender')}, "
+                 f"{cap['render'].get('samples')} samples per pixel, denoiser {cap['render'].get('denoiser')}."
+                 if cap.get("render") else ""),
               "", _section_run(cap), ""]
         L += method_table(cap) + [""]
         s = cap["methods"]["tracker"]["summary"]
@@ -977,7 +985,9 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--captures", help=f"comma-separated presets (default {','.join(DEFAULT_CAPTURES)}; "
                     "'none' for only the speed benchmark, e.g. --captures none --skip-issue3)")
-    ap.add_argument("--full", action="store_true", help="full-size captures (rendered on demand into the cache)")
+    ap.add_argument("--small", action="store_true",
+                    help="the committed small captures (samples/<name>) instead of the full-size ones")
+    ap.add_argument("--full", action="store_true", help=argparse.SUPPRESS)  # the default; kept for old commands
     ap.add_argument("--vertices", type=int, default=3000, help="tracker mesh vertices (default 3000)")
     ap.add_argument("--frames", type=int, help="only the first N frames of each capture")
     ap.add_argument("--ablation-capture", default="kimono")
@@ -1037,12 +1047,15 @@ def main(argv=None) -> int:
         names = ([] if args.captures == "none" else args.captures.split(",")) if args.captures \
             else list(DEFAULT_CAPTURES)
         sys.path.insert(0, str(ROOT / "samples"))
-        from render_capture import ensure_capture
+        from render_capture import SIZES, ensure_capture
 
         runs = {}
         for name in names:
-            folder = ensure_capture(name, "full") if args.full else ROOT / "samples" / name
-            data = CaptureData(folder, name + ("-full" if args.full else ""))
+            # full size where the preset has one (rendered on demand into the cache; this is
+            # slow the first time), else the committed small capture (sample has no full size)
+            full = not args.small and "full" in SIZES.get(name, ())
+            folder = ensure_capture(name, "full") if full else ROOT / "samples" / name
+            data = CaptureData(folder, name + ("-full" if full else ""))
             cap, run = bench_capture(data, settings, args)
             V = np.stack([data.gt(f) for f in cap["frames"]])
             cap["gt_motion_per_frame"] = [None] + list(
@@ -1064,7 +1077,7 @@ def main(argv=None) -> int:
             i3["run"] = _run_info(i3["seconds"])
             save_section(out_dir, "issue3", i3)
         ts = time.perf_counter()
-        floor = {} if not runs else {name: texture_floor(d, d.frames[: args.frames] if args.frames else d.frames)
+        floor = {} if not runs else {d.name: texture_floor(d, d.frames[: args.frames] if args.frames else d.frames)
                  for name, (d, _) in runs.items()}
         floor = {**(load_results(out_dir).get("texture_floor") or {}).get("values", {}), **floor}
         sec = {"values": floor, "command": command, "run": _run_info(time.perf_counter() - ts)}
