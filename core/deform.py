@@ -203,7 +203,6 @@ class ForceModel:
         self.scale_free_springs = bool(scale_free_springs)
         self._rings = None
         self._topology = None
-        self._lines, self._lines_state = None, None
         self.timings: dict[str, list] = {}
         w = self.weights.as_dict()
         if w["drift"] and flow is None:
@@ -286,16 +285,11 @@ class ForceModel:
             self._time("smoothness", t0)
         if w["drift"]:
             t0 = time.perf_counter()
-            # each vertex's nearest flow line l_v is searched again when the mesh state is
-            # refreshed (every refresh_every iterations): a vertex moves at most half an edge
-            # per iteration, the lines are about a vertex spacing apart, and the search is a
-            # quarter of F_d's cost at 15k vertices
-            lines = self._lines if self._lines_state is state else None
-            out["drift"], lines = drift_force(V, self.flow[0], self.flow[1], form=self.drift_form,
-                                              dead_zone=self.drift_dead_zone,
-                                              flow_lines=self._flow_lines, lines=lines)
-            self._lines, self._lines_state = lines, state
-            extra["drift_lines"] = lines
+            # l_v, each vertex's nearest flow line, is searched at every iteration: searching
+            # only at each refresh raised the sample's worst-frame drift from 0.94 % to 1.02 %
+            out["drift"], extra["drift_lines"] = drift_force(V, self.flow[0], self.flow[1], form=self.drift_form,
+                                                             dead_zone=self.drift_dead_zone,
+                                                             flow_lines=self._flow_lines)
             self._time("drift", t0)
         if w["inertia"]:
             t0 = time.perf_counter()
