@@ -110,10 +110,12 @@ class TrackerSettings:
     photometric_smoothing: int = 2       # 1-ring averaging passes on F_e (core.deform.ForceModel)
     # Mean edge lengths around a flow line's end where F_d is zero (core.forces.drift). The
     # geometric motion flow is uncertain along the surface by about half the motion; with no
-    # dead zone its error is what the mesh drifts by. Measured in BENCHMARKS.md (ablation row
-    # "drift dead zone 0"): 1 edge length lets F_e place vertices within that
-    # uncertainty while F_d still guides motions larger than an edge.
-    drift_dead_zone: float = 1.0
+    # dead zone its error is what the mesh drifts by. 2 edge lengths let F_e place vertices
+    # within that uncertainty while F_d still guides motions larger than that. Measured in
+    # BENCHMARKS.md (ablation rows "drift dead zone 0" and "drift dead zone 1"); on the small
+    # sample, 0.5, 1, 2 and 3 edge lengths left 1.76, 0.97, 0.84 and 0.84 % of the height of
+    # mean drift at the last frame.
+    drift_dead_zone: float = 2.0
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -449,6 +449,7 @@ def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print
     variants["Eq. (14) off"] = dataclasses.replace(settings, texture_propagation=False)
     # the choices the paper leaves open (docs/method.md), each undone in turn
     variants["drift dead zone 0"] = dataclasses.replace(settings, drift_dead_zone=0.0)
+    variants["drift dead zone 1"] = dataclasses.replace(settings, drift_dead_zone=1.0)
     variants["no F_e smoothing"] = dataclasses.replace(settings, photometric_smoothing=0)
     variants["no contact guard"] = dataclasses.replace(
         settings, integrator=dataclasses.replace(settings.integrator, collision_every=0))
