@@ -989,7 +989,8 @@ def main(argv=None) -> int:
     ap.add_argument("--small", action="store_true",
                     help="the committed small captures (samples/<name>) instead of the full-size ones")
     ap.add_argument("--full", action="store_true", help=argparse.SUPPRESS)  # the default; kept for old commands
-    ap.add_argument("--vertices", type=int, default=3000, help="tracker mesh vertices (default 3000)")
+    ap.add_argument("--vertices", type=int, default=None,
+                    help="tracker mesh vertices (default: the tracker's own default)")
     ap.add_argument("--frames", type=int, help="only the first N frames of each capture")
     ap.add_argument("--ablation-capture", default="kimono")
     ap.add_argument("--ablation-frames", type=int, default=5, help="frames per ablation run (default 5)")
@@ -1044,7 +1045,7 @@ def main(argv=None) -> int:
         sec["run"] = _run_info(time.perf_counter() - ts)
         results = save_section(out_dir, "texture_floor", sec)
     else:
-        settings = TrackerSettings(vertices=args.vertices)
+        settings = TrackerSettings() if args.vertices is None else TrackerSettings(vertices=args.vertices)
         names = ([] if args.captures == "none" else args.captures.split(",")) if args.captures \
             else list(DEFAULT_CAPTURES)
         sys.path.insert(0, str(ROOT / "samples"))
