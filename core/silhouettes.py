@@ -386,8 +386,9 @@ def distance_to_contour(mask, exact: bool = False, camera=None, frame=None):
         lut = np.zeros((int(labels.max()) + 1, 2), dtype=np.int32)
         lut[labels[ys, xs]] = np.stack([xs, ys], axis=1)
         nearest = lut[labels]
-    gy, gx = np.mgrid[0:H, 0:W]
-    dist = np.hypot(nearest[..., 0] - gx, nearest[..., 1] - gy).astype(np.float32)
+    dx = (nearest[..., 0] - np.arange(W, dtype=np.int32)[None, :]).astype(np.float32)
+    dy = (nearest[..., 1] - np.arange(H, dtype=np.int32)[:, None]).astype(np.float32)
+    dist = np.sqrt(dx * dx + dy * dy)        # exact: integer offsets, float32 like the result
     return dist, nearest
 
 
