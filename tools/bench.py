@@ -405,7 +405,7 @@ def bench_capture(data: CaptureData, settings, args, log=print) -> tuple[dict, d
     if "left_leg" in data.part_names and "right_leg" in data.part_names:
         out["legs"] = legs_section(data, frames, Vs, F, binding, hulls)
     out["seconds"] = time.perf_counter() - t_start
-    return out, {"V": Vs, "F": F, "frames": done, "binding": binding}
+    return out, {"V": Vs, "F": F, "frames": done, "binding": binding, "seconds": run["seconds"]}
 
 
 def gt_motion(data: CaptureData, frames) -> dict:
