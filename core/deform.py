@@ -45,14 +45,16 @@ Contact guard: the paper keeps surfaces apart with F_i (locally) and F_r (among 
 camera sees), but where two sheets meet in view of the cameras (legs that touch, a sleeve
 against the body) neither applies: our C_v counts a vertex as seen when it is within the depth
 tolerance of the front surface, so the vertices of a contact are not in V_empty. Every
-``collision_every`` (5) iterations and after the last one, the mesh is tested for intersecting
+``collision_every`` (10) iterations and after the last one, the mesh is tested for intersecting
 face pairs (:func:`core.mesh.intersecting_pairs`, faces sharing a vertex excluded); the
 vertices of intersecting faces and their ``collision_rings`` (1) ring go back to where they
 were at the last intersection-free test, with zero velocity, until no pair is left (after
 ``collision_passes`` (8) rounds every vertex goes back). Since each test starts from an
 intersection-free state (the initial mesh of a frame), the result of every frame is
 intersection-free by induction. Like the fold guard it only withholds motion: colliding parts
-stop at the contact. ``collision_every = 0`` turns it off; when the starting mesh itself
+stop at the contact. The test costs about as much as a few force evaluations at 35,000
+vertices (BENCHMARKS.md, stage ``contact_guard``), hence not at every iteration.
+``collision_every = 0`` turns it off; when the starting mesh itself
 intersects (a user template), the guard is off for that deformation and says so in the result.
 
 Refresh: visibility C_v, contour generators and V_empty are recomputed every ``refresh_every``
@@ -110,7 +112,7 @@ class IntegratorSettings:
     tol_percentile: float = 99.0
     fold_angle: float = 90.0
     fold_passes: int = 4
-    collision_every: int = 5
+    collision_every: int = 10
     collision_rings: int = 1
     collision_passes: int = 8
 

@@ -35,7 +35,8 @@ def two_spheres(gap=0.3):
 def test_sheets_pushed_together_stop_at_contact_with_no_intersections():
     V, F, half = two_spheres()
     model = PushTogether(V, F, half)
-    s = IntegratorSettings(max_iterations=15, tol=0.0, fold_angle=180.0, divergence_travel=10.0)
+    s = IntegratorSettings(max_iterations=15, tol=0.0, fold_angle=180.0, divergence_travel=10.0,
+                           collision_every=5)
     free = deform(V, model, IntegratorSettings(**{**s.__dict__, "collision_every": 0}))
     assert self_intersections(free.V, F) > 100, "without the guard the spheres pass through each other"
     res = deform(V, model, s)
