@@ -29,6 +29,9 @@ An interrupted render (Ctrl-C, a killed job) resumes: when ``render.partial.json
 same digest (preset, size, samples, geometry, texture, cameras), views whose image and mask
 are both on disk are kept and only the rest are rendered (``render.json`` counts them as
 ``resumed_views``). Each PNG is written under a temporary name and renamed, the mask last.
+While one process renders a capture (``render.partial.json`` names its pid), another that asks
+for the same capture (a second benchmark on a shared cache) waits for it instead of rendering
+the same views again.
 
 Choices: Cycles with a fixed seed and OIDN denoising so reruns are reproducible and PNGs
 compress; the "Standard" view transform so texture colours reach the images unchanged;
@@ -210,7 +213,8 @@ def render_spec(spec: Spec, out, name: str = "capture", size: str = "small", log
                 shutil.rmtree(out / sub)
     (out / "render.json").unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
-    partial.write_text(json.dumps({"signature": sig, "preset": name, "size": size}) + "\n")
+    partial.write_text(json.dumps({"signature": sig, "preset": name, "size": size,
+                                   "pid": os.getpid(), "host": _host()}) + "\n")
     skipped = 0
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="emc_render_") as td:
@@ -271,6 +275,38 @@ def render_spec(spec: Spec, out, name: str = "capture", size: str = "small", log
     return info
 
 
+def _host() -> str:
+    import socket
+
+    return socket.gethostname()
+
+
+def render_in_progress(out: Path, quiet_seconds: float = 600.0) -> bool:
+    """Is another process rendering into ``out`` right now? True when ``render.partial.json``
+    exists and names a live process on this host, or (written without one) when a file in the
+    folder changed within ``quiet_seconds``."""
+    partial = Path(out) / "render.partial.json"
+    if not partial.exists():
+        return False
+    try:
+        info = json.loads(partial.read_text())
+    except (OSError, ValueError):
+        info = {}
+    pid = info.get("pid")
+    if pid and info.get("host") == _host():
+        if int(pid) == os.getpid():
+            return False
+        try:
+            os.kill(int(pid), 0)
+            return True
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            return True
+    newest = max((p.stat().st_mtime for p in Path(out).rglob("*.png")), default=partial.stat().st_mtime)
+    return time.time() - newest < quiet_seconds
+
+
 def default_out(name: str, size: str) -> Path:
     """Where a preset's capture goes by default: committed small ones under samples/, full ones
     in the cache outside git (``~/.cache/elastic_mesh_capture/<preset>-full``)."""
@@ -298,6 +334,16 @@ def ensure_capture(name: str, size: str = "small", out=None, force: bool = False
         info = json.loads(info_file.read_text())
         if (info.get("preset"), info.get("size"), info.get("format_version")) == (name, size, FORMAT_VERSION):
             return out
+    if not force and render_in_progress(out):
+        # another job (a second benchmark on a shared cache, a render started by hand) is
+        # rendering this capture: wait for it rather than render the same views twice
+        log(f"{out}: another process is rendering it; waiting for render.json ...")
+        while render_in_progress(out) and not (out / "render.json").exists():
+            time.sleep(20)
+        if (out / "render.json").exists():
+            info = json.loads((out / "render.json").read_text())
+            if (info.get("preset"), info.get("size"), info.get("format_version")) == (name, size, FORMAT_VERSION):
+                return out
     log(f"rendering preset {name!r} ({size}) into {out}")
     spec = PRESETS[name](size)
     if samples:

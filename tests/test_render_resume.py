@@ -59,3 +59,30 @@ def test_interrupted_render_resumes_with_the_views_it_finished(tmp_path, monkeyp
     (out / "render.partial.json").write_text(json.dumps({"signature": "something else"}))
     info = rc.render_spec(spec, out, name="sample", size="small", log=lambda *a: None)
     assert info["resumed_views"] == 0
+
+
+def test_a_render_in_progress_elsewhere_is_recognised(tmp_path):
+    import os
+    import subprocess
+    import time
+
+    out = tmp_path / "cap"
+    (out / "images" / "c0").mkdir(parents=True)
+    assert not rc.render_in_progress(out)                     # nothing started
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        (out / "render.partial.json").write_text(json.dumps({"pid": other.pid, "host": rc._host()}))
+        assert rc.render_in_progress(out)
+    finally:
+        other.kill()
+        other.wait()
+    assert not rc.render_in_progress(out)                     # that process is gone
+    # written without a pid: judged by whether the views are still being written
+    (out / "render.partial.json").write_text(json.dumps({"signature": "x"}))
+    png = out / "images" / "c0" / "0000.png"
+    png.write_bytes(b"")
+    assert rc.render_in_progress(out)
+    old = time.time() - 3600
+    os.utime(png, (old, old))
+    os.utime(out / "render.partial.json", (old, old))
+    assert not rc.render_in_progress(out)
