@@ -183,9 +183,14 @@ def test_killed_run_resumes(capture, tmp_path):
     assert logged == [f for f in (0, 1, 2) if f > last]  # only the frames left are tracked
 
 
+#: Heavier than FAST so that a tracked frame takes long enough (about a second) for SIGINT to
+#: land while frames are still to do; with FAST the whole run can finish first.
+SLOWER = [*FAST, "--vertices", "3000", "--max-iterations", "150"]
+
+
 def test_ctrl_c_keeps_checkpoint(capture, tmp_path):
     out = tmp_path / "track.npz"
-    proc = subprocess.Popen(core_cmd("--capture", capture, "--out", out, *FAST), cwd=ROOT,
+    proc = subprocess.Popen(core_cmd("--capture", capture, "--out", out, *SLOWER), cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert _wait_checkpoint(proc, out), "no checkpoint appeared"
