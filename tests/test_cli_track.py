@@ -188,10 +188,18 @@ def test_killed_run_resumes(capture, tmp_path):
 SLOWER = [*FAST, "--vertices", "3000", "--max-iterations", "150"]
 
 
+def _interruptible():
+    """In the child: SIGINT back to its default. A shell without job control starts
+    background jobs with SIGINT ignored, children inherit that, and Python then installs no
+    KeyboardInterrupt handler; Ctrl-C in a terminal always reaches a foreground job."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_keeps_checkpoint(capture, tmp_path):
     out = tmp_path / "track.npz"
     proc = subprocess.Popen(core_cmd("--capture", capture, "--out", out, *SLOWER), cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_interruptible)
     try:
         assert _wait_checkpoint(proc, out), "no checkpoint appeared"
         proc.send_signal(signal.SIGINT)
