@@ -183,8 +183,9 @@ def test_killed_run_resumes(capture, tmp_path):
     assert logged == [f for f in (0, 1, 2) if f > last]  # only the frames left are tracked
 
 
-#: Heavier than FAST so that a tracked frame takes long enough (about a second) for SIGINT to
-#: land while frames are still to do; with FAST the whole run can finish first.
+#: Heavier than FAST: tracked frames of several seconds leave a wide margin for SIGINT to land
+#: while frames are still to do (the run is interrupted after its first frame, so the test
+#: itself stays quick).
 SLOWER = [*FAST, "--vertices", "3000", "--max-iterations", "150"]
 
 
