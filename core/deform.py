@@ -240,12 +240,12 @@ class ForceModel:
 
     def refresh(self, V) -> MeshState:
         """Recompute visibility, contour generators and V_empty at positions ``V``."""
-        from .visibility import contour_generators, face_planes, render_depth, visible_vertices
+        from .visibility import contour_generators, face_planes, render_depths, visible_vertices
 
         t0 = time.perf_counter()
         cams = self.frame.cameras
         scale = self.visibility_kw.get("scale", 1.0)
-        depths = map_threads(lambda c: render_depth(V, self.F, c, scale, cull_backfaces=True), cams)
+        depths = render_depths(V, self.F, cams, scale, cull_backfaces=True)
         kw = {k: v for k, v in self.visibility_kw.items() if k != "scale"}
         vis = visible_vertices(V, self.F, cams, depth_maps=depths, **kw)
         contour = None
@@ -353,7 +353,7 @@ class _ContactGuard:
         self.s = settings
         self._pairs = intersecting_pairs
         self.stats = {"checks": 0, "intersecting_pairs_found": 0, "vertices_held": 0,
-                      "full_reverts": 0, "seconds": 0.0}
+                      "full_reverts": 0, "seconds": 0.0, "final_intersecting_pairs": None}
         t0 = time.perf_counter()
         start = len(intersecting_pairs(V, F))
         self.enabled = settings.collision_every > 0 and start == 0
@@ -388,6 +388,7 @@ class _ContactGuard:
             V = np.where(held[:, None], self.clean, V)
             u = np.where(held[:, None], 0.0, u)
         self.stats["vertices_held"] += int(held.sum())
+        self.stats["final_intersecting_pairs"] = 0      # what the last pass left (or all reverted)
         self.clean = V.copy()
         self.stats["seconds"] += time.perf_counter() - t0
         return V, u

@@ -22,8 +22,15 @@ __all__ = ["blas_threads", "map_threads", "worker_count"]
 DEFAULT_BLAS_THREADS = 1
 
 
+_LIMITED = []          # limits in force from enclosing blas_threads blocks (outermost first)
+
+
+@contextlib.contextmanager
 def blas_threads(limit: int | None = DEFAULT_BLAS_THREADS):
     """Context manager limiting the BLAS thread pools to ``limit`` threads (None: no limit).
+
+    Nested blocks with the same limit (a tracked frame, the deformation inside it) cost
+    nothing: only the outermost one asks threadpoolctl, which inspects every loaded library.
 
     Examples
     --------
@@ -32,14 +39,21 @@ def blas_threads(limit: int | None = DEFAULT_BLAS_THREADS):
     ...     float((np.ones((4, 3)) @ np.ones(3)).sum())
     12.0
     """
-    if limit is None:
-        return contextlib.nullcontext()
+    if limit is None or (_LIMITED and _LIMITED[-1] == int(limit)):
+        yield None
+        return
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:  # optional: only a speed-up
-        return contextlib.nullcontext()
+        yield None
+        return
     import scipy.linalg  # noqa: F401  (load scipy's own BLAS so that it is limited too)
-    return threadpool_limits(limits=int(limit), user_api="blas")
+    with threadpool_limits(limits=int(limit), user_api="blas") as ctl:
+        _LIMITED.append(int(limit))
+        try:
+            yield ctl
+        finally:
+            _LIMITED.pop()
 
 
 _POOL = None

@@ -54,7 +54,7 @@ from .mesh import edges as mesh_edges
 from .mesh import vertex_normals
 from .metrics import self_intersection_count, silhouette_iou
 from .motion_flow import motion_flow
-from .visibility import render_depth, visible_vertices
+from .visibility import render_depths, visible_vertices
 from .threads import blas_threads, map_threads
 from .visual_hull import HullError, visual_hull_mesh
 
@@ -239,7 +239,7 @@ def _gradient_strength(V, views, visible) -> np.ndarray:
 
 
 def _visibility(V, F, frame: Frame, scale: float) -> np.ndarray:
-    depths = map_threads(lambda c: render_depth(V, F, c, scale, cull_backfaces=True), frame.cameras)
+    depths = render_depths(V, F, frame.cameras, scale, cull_backfaces=True)
     return visible_vertices(V, F, frame.cameras, depth_maps=depths)
 
 
@@ -362,7 +362,9 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
             "contact_guard": res.contacts,
             "cameras": [c.name for c in frame.cameras],
             "silhouette_iou": _frame_iou(res.V, F, frame, settings.iou_supersample)}
-    diag["self_intersections"] = int(self_intersection_count(res.V, F))
+    # the contact guard's last test already counted the result's intersections
+    n_int = res.contacts.get("final_intersecting_pairs")
+    diag["self_intersections"] = int(self_intersection_count(res.V, F) if n_int is None else n_int)
     stages["diagnostics"] = time.perf_counter() - ts
     diag["stage_seconds"] = stages
     diag["seconds"] = time.perf_counter() - t0

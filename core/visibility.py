@@ -35,7 +35,8 @@ import numpy as np
 from .capture import Camera, project_points
 from .mesh import _as_F, _as_V, edge_faces, edges
 
-__all__ = ["render", "render_depth", "render_face_ids", "mesh_silhouette", "visible_vertices",
+__all__ = ["render", "render_depth", "render_depths", "render_face_ids", "mesh_silhouette",
+           "visible_vertices",
            "contour_generators", "face_planes", "pixel_coordinates", "image_size"]
 
 _BUDGET = 1 << 21          # candidate pixels per vectorised batch (memory ~ 40 bytes each)
@@ -210,6 +211,15 @@ def render_depth(V, F, camera: Camera, scale: float = 1.0, cull_backfaces: bool 
     4.0
     """
     return render(V, F, camera, scale, cull_backfaces)[0]
+
+
+def render_depths(V, F, cameras: Sequence[Camera], scale: float = 1.0,
+                  cull_backfaces: bool = False) -> list:
+    """:func:`render_depth` for every camera, the cameras on a thread pool
+    (:func:`core.threads.map_threads`), in camera order."""
+    from .threads import map_threads
+
+    return map_threads(lambda c: render_depth(V, F, c, scale, cull_backfaces), list(cameras))
 
 
 def render_face_ids(V, F, camera: Camera, scale: float = 1.0, cull_backfaces: bool = False) -> np.ndarray:

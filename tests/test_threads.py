@@ -85,3 +85,17 @@ def test_photometric_force_does_not_depend_on_the_thread_count(monkeypatch):
         out.append(photometric_force(1.03 * V, N, frame.views, vis, 0.1, reference=ref))
     assert np.abs(out[0][0]).max() > 0
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+
+
+def test_nested_blas_threads_keep_the_limit_until_the_outermost_ends():
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+
+    def counts():
+        return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+
+    before = counts()
+    with threads.blas_threads(1):
+        with threads.blas_threads(1):
+            assert all(n == 1 for n in counts())
+        assert all(n == 1 for n in counts()), "the inner block must not lift the outer limit"
+    assert counts() == before

@@ -230,6 +230,17 @@ def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
     return tex.reshape(k, m, s * 3).astype(np.float32, copy=False), ok
 
 
+def _counted(V, normals, view: View, visible_c, min_cos):
+    """Vertices whose texture in ``view`` may count: visible there and, unless ``min_cos`` is
+    None, seen at least that squarely (the grazing-view rule of the module docstring)."""
+    idx = np.flatnonzero(visible_c)
+    if min_cos is not None and len(idx):
+        to_cam = view.camera.center - V[idx]
+        cos = np.einsum("ij,ij->i", np.asarray(normals)[idx], to_cam) / np.linalg.norm(to_cam, axis=1)
+        idx = idx[cos >= min_cos]
+    return idx
+
+
 def _accumulate(V, normals, views, visible, spacing, size, offsets, normalize, min_cos):
     V = np.asarray(V, np.float64)
     visible = np.asarray(visible, bool)
@@ -241,11 +252,7 @@ def _accumulate(V, normals, views, visible, spacing, size, offsets, normalize, m
     S = np.zeros((m, n, D))
     Q = np.zeros((m, n))
     for c, view in enumerate(views):
-        idx = np.flatnonzero(visible[:, c])
-        if min_cos is not None and len(idx):
-            to_cam = view.camera.center - V[idx]
-            cos = np.einsum("ij,ij->i", np.asarray(normals)[idx], to_cam) / np.linalg.norm(to_cam, axis=1)
-            idx = idx[cos >= min_cos]
+        idx = _counted(V, normals, view, visible[:, c], min_cos)
         if len(idx) == 0:
             continue
         tex, ok = sample_patches(V, normals, view, idx, spacing, size, offsets, normalize)
@@ -325,8 +332,7 @@ def projection_jacobian(camera, X):
     return uv, J
 
 
-def _patch_values_and_jacobian(V, normals, view: View, idx, spacing, size, normalize,
-                               frames=None):
+def _patch_values_and_jacobian(V, frames, view: View, idx, spacing, size, normalize):
     """Patches of vertices ``idx`` in one view and what their derivative with respect to a
     translation of the vertex (the whole patch moving with it, as in the finite differences)
     is made of.
@@ -339,6 +345,8 @@ def _patch_values_and_jacobian(V, normals, view: View, idx, spacing, size, norma
     not formed: with ZNCC, ``M = (dc - p dr^T) / r`` (``dc`` the centred image derivatives,
     ``dr = mean(p . dc)``), so ``w^T M = (w^T dc - (w . p) dr^T) / r`` is contracted from
     ``dc``, ``dr`` and ``r`` (:func:`_contract`).
+
+    ``frames`` is :func:`tangent_frames` of all the vertices' normals.
 
     Returns
     -------
@@ -362,10 +370,7 @@ def _patch_values_and_jacobian(V, normals, view: View, idx, spacing, size, norma
     """
     cam = view.camera
     q = np.asarray(V, np.float64)[idx]
-    if frames is None:
-        t1, t2 = tangent_frames(np.asarray(normals, np.float64)[idx])
-    else:                                   # tangent frames of all vertices, computed once
-        t1, t2 = frames[0][idx], frames[1][idx]
+    t1, t2 = frames[0][idx], frames[1][idx]      # tangent frames of all vertices, made once
     g = (patch_offsets(size) * float(spacing)).astype(np.float32)     # (s, 2)
     uv0, J = projection_jacobian(cam, q)                              # (k, 2), (k, 2, 3)
     Jt1 = np.einsum("kab,kb->ak", J, t1).astype(np.float32)          # (2, k)
@@ -437,15 +442,11 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
 
     def one_view(c):
         view = views[c]
-        idx = np.flatnonzero(visible[:, c])
-        if min_cos is not None and len(idx):
-            to_cam = view.camera.center - V[idx]
-            cos = np.einsum("ij,ij->i", normals[idx], to_cam) / np.linalg.norm(to_cam, axis=1)
-            idx = idx[cos >= min_cos]
+        idx = _counted(V, normals, view, visible[:, c], min_cos)
         if len(idx) == 0:
             return None
-        p, dc, dr, r, J, ok = _patch_values_and_jacobian(V, normals, view, idx, spacing, size,
-                                                         normalize, frames)
+        p, dc, dr, r, J, ok = _patch_values_and_jacobian(V, frames, view, idx, spacing, size,
+                                                         normalize)
         if not ok.all():
             idx, p, dc, dr, r, J = idx[ok], p[ok], dc[ok], dr[ok], r[ok], J[ok]
         return idx, p, dc, dr, r, J
