@@ -212,12 +212,15 @@ def project_points(X, camera: Camera) -> np.ndarray:
     return uv
 
 
-def undistort_points(uv, camera: Camera, iterations: int = 20) -> np.ndarray:
+def undistort_points(uv, camera: Camera, iterations: int = 20, initial=None,
+                     tol: float = 1e-12) -> np.ndarray:
     """Pixels (n, 2) to undistorted normalised image coordinates (n, 2).
 
     The same fixed-point iteration as ``cv2.undistortPoints`` (which uses 5 iterations by
-    default; more are used here so the result is the exact inverse of :func:`project_points`
-    for moderate distortion).
+    default; up to ``iterations`` are used here so the result is the exact inverse of
+    :func:`project_points` for moderate distortion). It stops early once no coordinate
+    changes by more than ``tol``; ``initial`` (n, 2), a guess of the undistorted coordinates
+    (the exact ones of nearby pixels, say), makes that take a few iterations instead of ~15.
     """
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     K = camera.K
@@ -226,14 +229,24 @@ def undistort_points(uv, camera: Camera, iterations: int = 20) -> np.ndarray:
     if not camera.has_distortion:
         return np.stack([x0, y0], axis=1)
     k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = camera.dist
-    x, y = x0.copy(), y0.copy()
+    if initial is None:
+        x, y = x0.copy(), y0.copy()
+    else:
+        g = np.asarray(initial, dtype=np.float64).reshape(-1, 2)
+        x, y = g[:, 0].copy(), g[:, 1].copy()
     for _ in range(iterations):
         r2 = x * x + y * y
         icdist = (1 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
         dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
         dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
-        x = (x0 - dx) * icdist
-        y = (y0 - dy) * icdist
+        xn = (x0 - dx) * icdist
+        yn = (y0 - dy) * icdist
+        # fmax skips NaN (points that have none stay NaN without holding the others back)
+        step = max(float(np.fmax.reduce(np.abs(xn - x), initial=0.0)),
+                   float(np.fmax.reduce(np.abs(yn - y), initial=0.0)))
+        x, y = xn, yn
+        if step <= tol:
+            break
     return np.stack([x, y], axis=1)
 
 

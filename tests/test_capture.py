@@ -151,3 +151,23 @@ def test_dome_masks_resolve_with_inconsistent_padding():
         assert m.shape[:2] == im.shape[:2] == (768, 1024)
     assert masks.path("10").endswith("lkB_00010_segmented.png")
     assert images.path("0").endswith("lkB_00001.png")
+
+
+def test_undistort_points_stops_early_and_uses_a_guess():
+    """The early exit and the initial guess give the same answer as the full iteration, and a
+    NaN pixel does not stop the others from converging."""
+    cam = Camera("c", K=[[800, 0, 320], [0, 800, 240], [0, 0, 1]], width=640, height=480,
+                 dist=[-0.25, 0.08, 0.001, -0.0005, 0.0])
+    rng = np.random.default_rng(3)
+    X = np.column_stack([rng.uniform(-0.35, 0.35, (200, 2)), np.ones(200)])
+    uv = cam.project(X)
+    full = undistort_points(uv, cam, iterations=200, tol=0.0)
+    np.testing.assert_allclose(undistort_points(uv, cam), full, atol=1e-10)
+    guess = X[:, :2] / X[:, 2:] + rng.normal(0, 1e-3, (200, 2))
+    np.testing.assert_allclose(undistort_points(uv, cam, initial=guess), full, atol=1e-10)
+    np.testing.assert_allclose(full, X[:, :2], atol=1e-9)
+    uv2 = uv.copy()
+    uv2[0] = np.nan
+    out = undistort_points(uv2, cam)
+    assert np.all(np.isnan(out[0]))
+    np.testing.assert_allclose(out[1:], full[1:], atol=1e-10)

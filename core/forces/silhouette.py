@@ -66,7 +66,10 @@ def silhouette_offsets(V, view: View, idx, tolerance: float = 0.75):
     w[~ok] = 0.0
     # back-project v' + w at depth z
     target = np.where(ok[:, None], uv + w, 0.0)
-    xn = undistort_points(target, cam)
+    Xc0 = cam.to_camera(X)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        guess = np.where(ok[:, None], Xc0[:, :2] / z[:, None], 0.0)   # v' itself, undistorted
+    xn = undistort_points(target, cam, initial=guess)
     Xc = np.column_stack([xn * z[:, None], z])
     Xw = (Xc - cam.t) @ cam.R                                # R^T (Xc - t)
     d = np.where(ok[:, None], Xw - X, 0.0)
