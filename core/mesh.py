@@ -488,8 +488,12 @@ def _min_duplicates(E, w, n):
 
 
 # -- self-intersections ----------------------------------------------------------------------
-def _pairs_in_cells(cell_ids, tri_ids):
-    """All pairs of triangles listed in the same cell; inputs are flat (cell, triangle) entries."""
+def _pairs_in_cells(cell_ids, tri_ids, tags=None):
+    """All pairs of triangles listed in the same cell; inputs are flat (cell, triangle) entries.
+
+    Returns the two triangles and the cell of every pair, and, with ``tags`` (one per entry),
+    the two entries' tags.
+    """
     order = np.argsort(cell_ids, kind="stable")
     cell_ids, tri_ids = cell_ids[order], tri_ids[order]
     bounds = np.flatnonzero(np.diff(cell_ids)) + 1
@@ -502,11 +506,15 @@ def _pairs_in_cells(cell_ids, tri_ids):
     total = int(n_after.sum())
     if total == 0:
         e = np.zeros(0, dtype=np.int64)
-        return e, e, e
+        return (e, e, e) if tags is None else (e, e, e, e, e)
     first = np.repeat(pos, n_after)
     offs = np.arange(total) - np.repeat(np.cumsum(n_after) - n_after, n_after)
     second = first + 1 + offs
-    return tri_ids[first], tri_ids[second], cell_ids[first]
+    out = (tri_ids[first], tri_ids[second], cell_ids[first])
+    if tags is None:
+        return out
+    tags = tags[order]
+    return out + (tags[first], tags[second])
 
 
 def _orient(a, b, c, d):
@@ -598,14 +606,18 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
     cy = ilo[tri, 1] + (k // sx) % sy
     cz = ilo[tri, 2] + k // (sx * sy)
     cell = (cz * dims[1] + cy) * dims[0] + cx
-    i, j, c = _pairs_in_cells(cell, tri)
-    # keep each pair only in the cell of its overlap's low corner; drops non-overlapping boxes
-    olo = np.maximum(ilo[i], ilo[j])
-    ohi = np.minimum(hi[i], hi[j])
-    overlap = np.all(np.maximum(lo[i], lo[j]) <= ohi, axis=1)
-    home = (olo[:, 2] * dims[1] + olo[:, 1]) * dims[0] + olo[:, 0]
-    keep = overlap & (home == c)
-    i, j = i[keep], j[keep]
+    # Each pair is kept only in the cell holding the low corner of the two boxes' overlap in
+    # cell coordinates, max(ilo_i, ilo_j) per axis. Both faces cover the cell, so both ilo are
+    # <= its coordinate, and the max equals it exactly when one of the two faces starts there:
+    # a bit per axis and entry ("the face starts in this cell"), or-ed over the pair.
+    start = ((cx == ilo[tri, 0]).astype(np.uint8) | ((cy == ilo[tri, 1]).astype(np.uint8) << 1)
+             | ((cz == ilo[tri, 2]).astype(np.uint8) << 2))
+    i, j, _, si, sj = _pairs_in_cells(cell, tri, start)
+    home = (si | sj) == 7
+    i, j = i[home], j[home]
+    # then drop pairs whose boxes do not overlap in world units
+    overlap = np.all(np.maximum(lo[i], lo[j]) <= np.minimum(hi[i], hi[j]), axis=1)
+    i, j = i[overlap], j[overlap]
     # exclude pairs that share a vertex
     Fi, Fj = F[i], F[j]
     share = np.zeros(len(i), dtype=bool)
