@@ -23,7 +23,11 @@ made here:
   pyramids is found exactly by 6 linear programs. With tolerance k > 0 the union of these
   boxes over all subsets leaving out k cameras is used. A coarse carve (about 32 cells along
   the longest side) then shrinks the box to the hull's, and ``resolution`` refers to that
-  box's longest side (about the subject's height for a standing person).
+  box's longest side (about the subject's height for a standing person). A user's box (a
+  studio's capture volume, a floor, the box a data set supplies) is also a constraint: the
+  field is clipped by the box's signed distance, so the hull ends at its faces. A carve
+  cannot remove what every camera sees only behind the subject (under the feet when all the
+  cameras look down, say); a box is how such space is cut away.
 * **Coarse-to-fine.** Octree-like on a dense array: cells of 2^L fine steps are classified as
   certainly outside, certainly inside or unknown with a conservative test (the whole cell's
   ball, projected, must lie on one side of the contour: the distance at the centre must exceed
@@ -427,8 +431,8 @@ def visual_hull(masks, rig: Rig, voxel_size: float | None = None, resolution: in
     tolerance : int
         A point survives when at most this many cameras reject it.
     bounds : ((3,), (3,)) array_like, optional
-        World box ``(lo, hi)`` to carve in. Default: found from the silhouette cones
-        (:func:`hull_bounds`), then tightened by a coarse carve.
+        World box ``(lo, hi)`` to carve in; the hull is clipped to it. Default: found from the
+        silhouette cones (:func:`hull_bounds`), then tightened by a coarse carve.
     frame : int, optional
         Frame number, only used in error messages.
 
@@ -446,12 +450,14 @@ def visual_hull(masks, rig: Rig, voxel_size: float | None = None, resolution: in
     k = int(tolerance)
     if not 0 <= k < len(rig):
         raise HullError(f"tolerance must be in [0, {len(rig) - 1}], got {tolerance}")
+    box = None
     if bounds is None:
         lo, hi = hull_bounds(masks, rig, k, frame)
     else:
         lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in bounds)
-        if not np.all(hi > lo):
-            raise HullError(f"bounds must satisfy lo < hi, got {lo.tolist()} {hi.tolist()}")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi > lo)):
+            raise HullError(f"bounds must be finite with lo < hi, got {lo.tolist()} {hi.tolist()}")
+        box = (lo.copy(), hi.copy())
     views = _Views(masks, rig)
     lo, hi = _coarse_box(views, lo, hi, k, rig, frame)
     if voxel_size is None:
@@ -501,10 +507,21 @@ def visual_hull(masks, rig: Rig, voxel_size: float | None = None, resolution: in
         boundary = ndi.binary_dilation(sign, fp) & ndi.binary_dilation(~sign, fp)
         todo = np.argwhere(boundary & ~exact)
     stats["exact"] = n_exact
+    if box is not None:
+        _clip_to_box(fieldv, origin, s, *box)
     if not (fieldv > 0).any():
         raise HullError("empty visual hull: no voxel survives carving"
                         + (f" (frame {frame})" if frame is not None else ""))
     return HullVolume(fieldv, origin, s, k, exact, stats)
+
+
+def _clip_to_box(fieldv, origin, step, lo, hi):
+    """``field <- min(field, box SDF)`` in place (the box's signed distance, positive inside;
+    exact inside and on the faces' outer side, which is all the iso-surface needs)."""
+    axes = [origin[a] + step * np.arange(fieldv.shape[a]) for a in range(3)]
+    d = [np.minimum(x - lo[a], hi[a] - x).astype(np.float32) for a, x in enumerate(axes)]
+    sdf = np.minimum(np.minimum(d[0][:, None, None], d[1][None, :, None]), d[2][None, None, :])
+    np.minimum(fieldv, sdf, out=fieldv)
 
 
 def _fill_blocks(label, cells, size, val):

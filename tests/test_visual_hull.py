@@ -182,6 +182,23 @@ def test_camera_that_sees_nothing(rig, masks):
         visual_hull(m2, r2, bounds=([-1.5] * 3, [1.5] * 3), tolerance=1)
 
 
+def test_given_bounds_clip_the_hull(rig, masks, hull):
+    """A user's box (a floor at z = -0.3 here) is a constraint: the hull ends at its face,
+    closed, and is unchanged away from it."""
+    _, V0, _ = hull
+    lo, hi = hull_bounds(masks, rig)
+    lo = np.array([lo[0], lo[1], -0.3])
+    V, F = hull_mesh(visual_hull(masks, rig, resolution=40, bounds=(lo, hi)))
+    assert is_watertight(F) and is_manifold(F)
+    assert V[:, 2].min() >= -0.3 - 1e-6
+    assert V[:, 2].min() <= -0.3 + 1e-3            # it reaches the floor (a flat cap)
+    cap = np.abs(V[:, 2] + 0.3) < 1e-3
+    assert np.hypot(V[cap, 0], V[cap, 1]).max() > 0.9 * np.sqrt(RADIUS ** 2 - 0.3 ** 2)
+    np.testing.assert_allclose(V[:, 2].max(), V0[:, 2].max(), atol=0.02)
+    with pytest.raises(HullError, match="lo < hi"):
+        visual_hull(masks, rig, bounds=(hi, lo))
+
+
 def test_empty_hull(rig, masks):
     bad = [m.copy() for m in masks]
     bad[0][:] = False
