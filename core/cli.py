@@ -6,7 +6,7 @@ Usage (run from the repository root, where ``core`` is a top-level package)::
         [--camera-offset N] [--mask-camera-offset N] --frames A-B --out track.npz
         [--vertices N] [--init MESH] [--silhouettes auto|masks|chroma|background|median]
         [--max-iterations N] [--initial-iterations N] [--hull-resolution N]
-        [--weights alpha=0.2,beta=0.15,...] [--no-resume] [--restart-if-changed]
+        [--bounds X0 Y0 Z0 X1 Y1 Z1] [--weights alpha=0.2,beta=0.15,...] [--no-resume] [--restart-if-changed]
     python -m core track --capture DIR [--frames A-B] --out track.npz ...
 
 ``--capture DIR`` (a folder holding ``capture.json``, or the file itself) replaces the
@@ -266,6 +266,9 @@ def add_tracking_arguments(p: argparse.ArgumentParser, default_vertices: int | N
                    help="iterations of the frame-0 mesh fit at most")
     g.add_argument("--hull-resolution", type=_positive_int, metavar="N",
                    help="voxels along the frame-0 visual hull's longest side")
+    g.add_argument("--bounds", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+                   help="capture volume (world units, the calibration's) that clips the visual "
+                        "hulls, e.g. a floor: default found from the silhouettes")
     g.add_argument("--weights", type=parse_weights, default={}, metavar="alpha=..,beta=..",
                    help="force weights (alpha photometric, beta silhouette, gamma smoothness, "
                         "delta drift, epsilon inertia, zeta repulsive); 0 turns a force off")
@@ -296,6 +299,13 @@ def settings_from_args(args):
                                                    max_iterations=int(args.initial_iterations))
     if getattr(args, "hull_resolution", None):
         s.hull_resolution = int(args.hull_resolution)
+    if getattr(args, "bounds", None):
+        b = [float(x) for x in args.bounds]
+        lo, hi = b[:3], b[3:]
+        if not all(h > l for l, h in zip(lo, hi)):
+            raise InputError(f"--bounds {' '.join(map(str, b))}: each of X1 Y1 Z1 must exceed "
+                             "X0 Y0 Z0")
+        s.hull_bounds = [lo, hi]
     if getattr(args, "weights", None):
         s.weights = dataclasses.replace(s.weights, **args.weights)
     return s

@@ -95,6 +95,9 @@ class TrackerSettings:
     hull_resolution: int = 96            # voxels along the hull's longest side
     hull_tolerance: int = 0              # cameras that may reject a hull voxel (bad masks)
     flow_hull_resolution: int = 64       # per-frame hulls for the motion flow
+    # Capture volume [[x0, y0, z0], [x1, y1, z1]] (world units) that clips every visual hull
+    # (core.visual_hull: a floor, the studio's volume); None: found from the silhouettes.
+    hull_bounds: list | None = None
     visibility_scale: float = 0.5        # depth maps at this fraction of the image size
     drift_form: str = "end"              # see core.forces.drift
     inertia_form: str = "end"            # see core.forces.inertia
@@ -191,7 +194,8 @@ def _initial_state(frame: Frame, settings: TrackerSettings, template=None):
         try:
             Vh, Fh = visual_hull_mesh(masks, rig, target_vertices=settings.vertices,
                                       resolution=settings.hull_resolution,
-                                      tolerance=settings.hull_tolerance, frame=frame.number)
+                                      tolerance=settings.hull_tolerance,
+                                      bounds=settings.hull_bounds, frame=frame.number)
         except HullError as e:
             raise TrackError(f"frame {frame.number}: visual hull failed: {e}", frame.number) from e
         t_hull = time.perf_counter() - t0
@@ -308,7 +312,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
         try:
             Vh, _ = visual_hull_mesh(masks, rig, target_vertices=None,
                                      resolution=settings.flow_hull_resolution,
-                                     tolerance=settings.hull_tolerance, frame=frame.number)
+                                     tolerance=settings.hull_tolerance,
+                                     bounds=settings.hull_bounds, frame=frame.number)
         except HullError as err:
             raise TrackError(f"frame {frame.number}: visual hull failed: {err}", frame.number) from err
         stages["visual_hull"] = time.perf_counter() - ts

@@ -296,6 +296,14 @@ def test_parse_weights_and_settings():
     s = core_cli.settings_from_args(a)
     assert s.weights.beta == 0.0 and s.weights.alpha == 0.2
     assert s.vertices == 700 and s.integrator.max_iterations == 9
+    assert s.hull_bounds is None
+    a = p.parse_args(["track", "--capture", "c", "--out", "t.npz", "--bounds", "-1", "-1", "0",
+                      "1", "1", "2"])
+    assert core_cli.settings_from_args(a).hull_bounds == [[-1.0, -1.0, 0.0], [1.0, 1.0, 2.0]]
+    a = p.parse_args(["track", "--capture", "c", "--out", "t.npz", "--bounds", "-1", "-1", "3",
+                      "1", "1", "2"])
+    with pytest.raises(core_cli.InputError, match="--bounds"):
+        core_cli.settings_from_args(a)
 
 
 def test_progress_bar_text():
