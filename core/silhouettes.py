@@ -344,7 +344,8 @@ def contour_pixels(mask) -> np.ndarray:
     return (u != 0) & (cv2.erode(u, np.ones((3, 3), np.uint8)) == 0)
 
 
-def distance_to_contour(mask, exact: bool = False, camera=None, frame=None):
+def distance_to_contour(mask, exact: bool = False, camera=None, frame=None,
+                        margin: int | None = None, crop: bool = False):
     """Distance from every pixel to the nearest contour pixel of a silhouette, and which one.
 
     The silhouette force needs, for a projected contour generator v', the shortest 2D vector
@@ -359,6 +360,16 @@ def distance_to_contour(mask, exact: bool = False, camera=None, frame=None):
         picks the nearest contour pixel (exact or within a hair of it), and the distance
         returned is then recomputed exactly to that pixel. True: the exact Euclidean transform
         of ``scipy.ndimage.distance_transform_edt`` (slower).
+    margin : int, optional
+        Compute the transform only over the contour's bounding box grown by ``margin``
+        pixels (the silhouette force looks up vertices projected near the silhouette; a
+        subject filling a third of the frame makes this ~3x cheaper). Pixels outside that box
+        get the contour pixel found for the nearest pixel of the box, and the exact distance
+        to it: an upper bound of the true distance there. None: the whole image.
+    crop : bool
+        With ``margin``, return only that box: ``(dist, nearest, (x0, y0))``, the box's arrays
+        and its origin, for callers that clamp their lookups into it (a full-size result costs
+        as much as the transform).
 
     Returns
     -------
@@ -368,28 +379,55 @@ def distance_to_contour(mask, exact: bool = False, camera=None, frame=None):
         ``(x, y)`` pixel coordinates (column, row: the order of :meth:`Camera.project`) of the
         nearest contour pixel (see :func:`contour_pixels`).
     """
-    import cv2
-
     c = contour_pixels(mask)
     if not c.any():
         raise SilhouetteError(f"{_where(camera, frame)}silhouette has no contour (empty or full mask)")
     H, W = c.shape
+    if margin is not None:
+        ys, xs = np.nonzero(c)
+        m = max(0, int(margin))
+        x0, x1 = max(0, xs.min() - m), min(W, xs.max() + 1 + m)
+        y0, y1 = max(0, ys.min() - m), min(H, ys.max() + 1 + m)
+        if (x1 - x0) * (y1 - y0) < 0.8 * H * W:
+            near = _nearest_contour_pixel(c[y0:y1, x0:x1], exact)
+            near += np.array([x0, y0], np.int32)          # back in full-image coordinates
+            if crop:
+                return _offset_distance(near, x0, y0), near, (int(x0), int(y0))
+            # full size by clamping every pixel into the box (edge padding)
+            nearest = np.pad(near, ((y0, H - y1), (x0, W - x1), (0, 0)), mode="edge")
+            return _offset_distance(nearest), nearest
+    if crop:
+        nearest = _nearest_contour_pixel(c, exact)
+        return _offset_distance(nearest), nearest, (0, 0)
+    nearest = _nearest_contour_pixel(c, exact)
+    return _offset_distance(nearest), nearest
+
+
+def _nearest_contour_pixel(c, exact):
+    """(H, W, 2) int32 ``(x, y)`` of the contour pixel (of the non-empty ``c``) nearest each
+    pixel."""
+    import cv2
+
     if exact:
         from scipy.ndimage import distance_transform_edt
 
         _, (iy, ix) = distance_transform_edt(~c, return_indices=True)
-        nearest = np.stack([ix, iy], axis=-1).astype(np.int32)
-    else:
-        _, labels = cv2.distanceTransformWithLabels((~c).astype(np.uint8), cv2.DIST_L2, 5,
-                                                    labelType=cv2.DIST_LABEL_PIXEL)
-        ys, xs = np.nonzero(c)
-        lut = np.zeros((int(labels.max()) + 1, 2), dtype=np.int32)
-        lut[labels[ys, xs]] = np.stack([xs, ys], axis=1)
-        nearest = lut[labels]
-    dx = (nearest[..., 0] - np.arange(W, dtype=np.int32)[None, :]).astype(np.float32)
-    dy = (nearest[..., 1] - np.arange(H, dtype=np.int32)[:, None]).astype(np.float32)
-    dist = np.sqrt(dx * dx + dy * dy)        # exact: integer offsets, float32 like the result
-    return dist, nearest
+        return np.stack([ix, iy], axis=-1).astype(np.int32)
+    _, labels = cv2.distanceTransformWithLabels((~c).astype(np.uint8), cv2.DIST_L2, 5,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    ys, xs = np.nonzero(c)
+    lut = np.zeros((int(labels.max()) + 1, 2), dtype=np.int32)
+    lut[labels[ys, xs]] = np.stack([xs, ys], axis=1)
+    return lut[labels]
+
+
+def _offset_distance(nearest, x0: int = 0, y0: int = 0):
+    """Exact distance (H, W) float32 from each pixel (of an image whose pixel (0, 0) is
+    ``(x0, y0)``) to its ``nearest`` (H, W, 2) pixel."""
+    H, W = nearest.shape[:2]
+    dx = (nearest[..., 0] - np.arange(x0, x0 + W, dtype=np.int32)[None, :]).astype(np.float32)
+    dy = (nearest[..., 1] - np.arange(y0, y0 + H, dtype=np.int32)[:, None]).astype(np.float32)
+    return np.sqrt(dx * dx + dy * dy)        # exact: integer offsets, float32 like the result
 
 
 def check_mask(mask, camera=None, frame=None, shape=None) -> np.ndarray:

@@ -179,3 +179,30 @@ def test_check_mask_errors():
         S.check_mask(good, "cam01", frame=4, shape=(3, 4))
     with pytest.raises(S.SilhouetteError, match="no contour"):
         S.distance_to_contour(np.zeros((5, 5), bool), camera="c1", frame=0)
+
+
+def test_distance_to_contour_cropped_matches_the_full_transform_near_the_contour():
+    """With a margin, the transform is exact within the contour's box grown by the margin, and
+    beyond it the pixel found is still a contour pixel at an exact (upper-bound) distance."""
+    from elastic_mesh_capture.core.silhouettes import contour_pixels, distance_to_contour
+
+    H, W = 240, 320
+    v, u = np.mgrid[0:H, 0:W]
+    mask = ((u - 200) ** 2 / 30 ** 2 + (v - 110) ** 2 / 50 ** 2 <= 1) | ((u > 150) & (u < 160) & (v > 100) & (v < 180))
+    d0, _ = distance_to_contour(mask, exact=True)
+    dc, nc = distance_to_contour(mask)                 # the chamfer on the whole image
+    d1, n1 = distance_to_contour(mask, margin=12)
+    c = contour_pixels(mask)
+    ys, xs = np.nonzero(c)
+    box = (u >= xs.min() - 12) & (u <= xs.max() + 12) & (v >= ys.min() - 12) & (v <= ys.max() + 12)
+    assert not box.all()
+    np.testing.assert_array_equal(d1[box], dc[box])               # same as the whole image's
+    np.testing.assert_array_equal(n1[box], nc[box])
+    d2, n2, (x0, y0) = distance_to_contour(mask, margin=12, crop=True)
+    assert (x0, y0) == (xs.min() - 12, ys.min() - 12) and d2.shape == (box.any(1).sum(), box.any(0).sum())
+    np.testing.assert_array_equal(d2, d1[y0:y0 + d2.shape[0], x0:x0 + d2.shape[1]])
+    np.testing.assert_array_equal(n2, n1[y0:y0 + d2.shape[0], x0:x0 + d2.shape[1]])
+    assert np.all(c[n1[..., 1], n1[..., 0]])                      # always a contour pixel
+    assert np.all(d1 >= d0 - 1e-4)                                # never below the true one
+    assert np.any(d1[~box] > d0[~box] + 1)                        # (where it is one)
+    np.testing.assert_allclose(d1, np.hypot(n1[..., 0] - u, n1[..., 1] - v), rtol=1e-6)

@@ -54,6 +54,12 @@ class ForceInputError(ValueError):
     """Inputs to a force with the wrong shape or content; the message names what is wrong."""
 
 
+#: Pixels around the observed contour's bounding box within which the silhouette force's
+#: nearest-contour lookup is exact (beyond, the nearest of the box's border pixel is used). A
+#: contour generator's projection is rarely more than a frame's motion from the contour.
+CONTOUR_MARGIN = 96
+
+
 @dataclass(eq=False)
 class View:
     """One camera's observation at one frame.
@@ -71,7 +77,8 @@ class View:
     (image-gradient magnitude, for Eq. (13)), :attr:`contour_distance` and
     :attr:`contour_nearest` (for the silhouette force; from
     :func:`core.silhouettes.distance_to_contour`, whose contour is the inner boundary with
-    8-neighbours; a mask with no contour (empty or full) gives infinite distances).
+    8-neighbours, exact within :data:`CONTOUR_MARGIN` pixels of the contour's bounding box;
+    a mask with no contour (empty or full) gives infinite distances).
     """
 
     camera: Camera
@@ -120,26 +127,51 @@ class View:
         return self._cached("gradient", f)
 
     def _contour(self):
+        """The silhouette force's contour lookup: distances and nearest contour pixels over the
+        contour's box grown by :data:`CONTOUR_MARGIN`, and the box's origin."""
         def f():
             from ..silhouettes import SilhouetteError, distance_to_contour
 
             try:
-                dist, nearest = distance_to_contour(self.mask, camera=self.camera.name)
+                return distance_to_contour(self.mask, camera=self.camera.name,
+                                           margin=CONTOUR_MARGIN, crop=True)
             except SilhouetteError:  # no contour at all (an empty or full mask)
-                H, W = self.mask.shape
-                return (np.full((H, W), np.inf, np.float32), np.full((H, W, 2), np.nan, np.float32))
-            return dist, nearest.astype(np.float32)
+                return (np.full((1, 1), np.inf, np.float32), np.full((1, 1, 2), np.nan, np.float32),
+                        (0, 0))
         return self._cached("contour", f)
+
+    def contour_at(self, px, py):
+        """Nearest observed-contour pixel ``(x, y)`` (k, 2) float64 and the distance to it (k,)
+        for integer pixels ``px``, ``py`` (k,) inside the image (clamped into the lookup's box,
+        see :data:`CONTOUR_MARGIN`)."""
+        dist, near, (x0, y0) = self._contour()
+        h, w = dist.shape
+        iy = np.clip(np.asarray(py) - y0, 0, h - 1)
+        ix = np.clip(np.asarray(px) - x0, 0, w - 1)
+        return near[iy, ix].astype(np.float64), dist[iy, ix]
+
+    def _contour_full(self, k):
+        def f():
+            dist, near, (x0, y0) = self._contour()
+            H, W = self.mask.shape
+            if dist.shape == (1, 1) and not np.isfinite(dist[0, 0]):
+                return np.full((H, W), np.inf, np.float32), np.full((H, W, 2), np.nan, np.float32)
+            pad = ((y0, H - y0 - dist.shape[0]), (x0, W - x0 - dist.shape[1]))
+            nearest = np.pad(near, pad + ((0, 0),), mode="edge")
+            from ..silhouettes import _offset_distance
+
+            return _offset_distance(nearest), nearest.astype(np.float32)
+        return self._cached("contour_full", f)[k]
 
     @property
     def contour_distance(self) -> np.ndarray:
         """(H, W) float32: pixels from each pixel centre to the observed contour of S_o,c."""
-        return self._contour()[0]
+        return self._contour_full(0)
 
     @property
     def contour_nearest(self) -> np.ndarray:
         """(H, W, 2) float32: ``(x, y)`` of the nearest observed-contour pixel."""
-        return self._contour()[1]
+        return self._contour_full(1)
 
 
 @dataclass

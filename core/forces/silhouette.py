@@ -9,8 +9,8 @@ vector ``w`` from ``v'`` to the observed contour and back-project it to a 3D vec
 Choices:
 
 * **On the observed contour** means within ``tolerance`` pixels (default 0.75) of it. The
-  contour is the inner boundary of the mask (mask pixels with a 4-neighbour outside);
-  distances and nearest contour pixels come from :attr:`core.forces.View.contour_nearest`,
+  contour is the inner boundary of the mask (mask pixels with an 8-neighbour outside);
+  distances and nearest contour pixels come from :meth:`core.forces.View.contour_at`,
   looked up at the pixel nearest ``v'``. The 2D vector is from ``v'`` itself (sub-pixel) to that
   contour pixel's centre; since the contour pixels are the *inner* boundary, the target is
   moved half a pixel further outwards along ``w`` when ``v'`` is inside S_o,c and half a pixel
@@ -29,6 +29,7 @@ from typing import Sequence
 import numpy as np
 
 from ..capture import undistort_points
+from ..threads import map_threads
 from . import ForceInputError, View
 
 __all__ = ["silhouette_force", "silhouette_offsets"]
@@ -54,8 +55,7 @@ def silhouette_offsets(V, view: View, idx, tolerance: float = 0.75):
     px = np.clip(np.rint(np.nan_to_num(uv[:, 0])), 0, W - 1).astype(np.int64)
     py = np.clip(np.rint(np.nan_to_num(uv[:, 1])), 0, H - 1).astype(np.int64)
     ok &= (uv[:, 0] >= -0.5) & (uv[:, 0] <= W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= H - 0.5)
-    near = view.contour_nearest[py, px].astype(np.float64)
-    dist = view.contour_distance[py, px]
+    near, dist = view.contour_at(px, py)
     inside = view.mask[py, px]
     w = near - uv
     L = np.linalg.norm(w, axis=1)
@@ -106,6 +106,8 @@ def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
                               f"({len(V)}, {len(views)}) (vertices x views)")
     act = contour if visible is None else contour & np.asarray(visible, bool)
     F = np.zeros_like(V)
+    # the views' contour distance transforms (cached on first use) built on the thread pool
+    map_threads(lambda v: v.contour_at(0, 0), [views[c] for c in np.flatnonzero(act.any(0))])
     for c, view in enumerate(views):
         idx = np.flatnonzero(act[:, c])
         if len(idx) == 0:
