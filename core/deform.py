@@ -28,6 +28,22 @@ synthetic sphere a handful of vertices (texture discontinuities, vertices seen b
 only) keep trading F_e against F_i at ~0.1 edge lengths per iteration for ever while the 99th
 percentile falls below 0.01; ``tol_percentile=100`` is the strict rule.
 
+Energy rule (optional, ``energy_patience`` > 0; on for the intra-frame deformation of frame 0,
+see :class:`core.tracker.TrackerSettings`): with F_e on, the mean E_e over the vertices that
+have it is recorded at every iteration; when it has not reached a new low (by ``energy_tol``,
+0.5 %, relative) for ``energy_patience`` (4 for frame 0) iterations, the deformation stops
+and returns the iterate with the lowest mean E_e. 0.5 % is the noise of the mean once it has
+levelled off (consecutive values on dome-lkB differ by 0.5 to 1 %: visibility refreshes and
+F_e's own noise); on the small sample, kimono and dome-lkB, patience 4 with 0.5 % and
+patience 5 with 0.2 % gave frame-0 meshes within 0.005 % of the height of each other. The forces are normalised per iteration, so Eq. (1) has no
+total energy to watch, and on real footage the displacement rule is met late or never: F_e's
+noise keeps a few vertices moving while the mesh has long stopped improving. On dome-lkB
+(20 cameras, 20k vertices) mean E_e fell from 1.83 to 1.39 within 8 iterations, hovered
+at 1.37-1.40 until about 30 and then rose slowly (1.44 at 60); on the small sample the frame-0 mesh after 15 iterations was
+as close to the ground truth as after 60 (BENCHMARKS.md, issue 3). For tracking, with F_d
+driving large motions, the rule stopped too early (small kimono: 1.68 % worst drift against
+1.54 %), so the tracker keeps the displacement rule.
+
 Divergence: non-finite positions, an edge longer than ``divergence_stretch`` (5) times the
 longest edge at the start, or a vertex farther than ``divergence_travel`` (0.5) times the
 bounding-box diagonal from where it started raise :class:`DivergenceError` naming the iteration
@@ -115,6 +131,8 @@ class IntegratorSettings:
     collision_every: int = 10
     collision_rings: int = 1
     collision_passes: int = 8
+    energy_patience: int = 0
+    energy_tol: float = 0.005
 
 
 @dataclass
@@ -322,6 +340,9 @@ class DeformResult:
     seconds: float = 0.0
     timings: dict = field(default_factory=dict)           # name -> total seconds
     contacts: dict = field(default_factory=dict)          # the contact guard's counts
+    energy: list = field(default_factory=list)            # mean E_e per iteration (F_e on)
+    stopped_by: str = "max_iterations"                    # "displacement", "energy", "callback"
+    best_iteration: int | None = None                     # the iterate returned (energy rule)
 
 
 def _undo_folds(V, Vn, u, F, cos_max, passes):
@@ -395,7 +416,8 @@ class _ContactGuard:
 
 
 def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
-           force_hook: Callable | None = None, callback: Callable | None = None) -> DeformResult:
+           force_hook: Callable | None = None, callback: Callable | None = None,
+           guess=None) -> DeformResult:
     """Deform ``V`` until the forces of ``model`` are in equilibrium (Sec. 2.4 step 4).
 
     Parameters
@@ -410,6 +432,10 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
         iteration's ``E_e`` when F_e is on.
     callback : callable, optional
         ``callback(iteration, V, max_displacement)`` after each iteration; returning True stops.
+    guess : (n, 3) float64, optional
+        Positions to start iterating from instead of ``V`` (a warm start); the contact guard
+        first sends the vertices of any faces it makes intersect back to ``V``, which must be
+        intersection-free for that. Divergence is still measured from ``V``.
 
     Returns
     -------
@@ -424,10 +450,10 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
     Runs with the BLAS libraries limited to one thread (:func:`core.threads.blas_threads`).
     """
     with blas_threads():
-        return _deform(V, model, settings, force_hook, callback)
+        return _deform(V, model, settings, force_hook, callback, guess)
 
 
-def _deform(V, model, settings, force_hook, callback) -> DeformResult:
+def _deform(V, model, settings, force_hook, callback, guess=None) -> DeformResult:
     s = settings or IntegratorSettings()
     V = np.array(V, dtype=np.float64)
     V_start = V.copy()
@@ -442,7 +468,10 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     quiet = 0
     result = DeformResult(V, 0, False)
     guard = _ContactGuard(V, model.F, s)
+    if guess is not None:
+        V, u = guard(np.array(guess, dtype=np.float64).reshape(V.shape), u)
     raw, extra = {}, {}
+    best_E, best_V, since_best = np.inf, None, 0
     for it in range(int(s.max_iterations)):
         if it and s.collision_every > 0 and it % s.collision_every == 0:
             V, u = guard(V, u)
@@ -452,6 +481,22 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
         bad = [k for k, f in raw.items() if not np.all(np.isfinite(f))]
         if bad:
             raise DivergenceError(it, "non-finite values in the raw force(s) " + ", ".join(bad), V)
+        if "E_e" in extra:
+            Ee = np.asarray(extra["E_e"], np.float64)
+            Ee = Ee[np.isfinite(Ee)]
+            Em = float(Ee.mean()) if len(Ee) else np.nan
+            result.energy.append(Em)
+            if s.energy_patience > 0 and np.isfinite(Em):
+                if Em < best_E * (1.0 - s.energy_tol):
+                    best_E, best_V, since_best = Em, V.copy(), 0
+                    result.best_iteration = it
+                else:
+                    since_best += 1
+                    if since_best >= s.energy_patience:
+                        # the photometric energy has stopped falling: return its best iterate
+                        V, u = best_V, np.zeros_like(u)
+                        result.converged, result.stopped_by = True, "energy"
+                        break
         Ft = total_force(raw, model.weights, norm) if raw else np.zeros_like(V)
         if force_hook is not None:
             t0 = time.perf_counter()
@@ -484,10 +529,11 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
         result.displacement_percentile.append(dq)
         result.iterations = it + 1
         if callback is not None and callback(it, V, dmax):
+            result.stopped_by = "callback"
             break
         quiet = quiet + 1 if dq < s.tol else 0
         if quiet >= s.patience:
-            result.converged = True
+            result.converged, result.stopped_by = True, "displacement"
             break
     V, u = guard(V, u)
     result.V = V

@@ -87,10 +87,13 @@ class TrackerSettings:
     # height, minimum IoU within 0.01; the ablation row "80 iterations" in BENCHMARKS.md) at
     # half the cost.
     integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=40, tol=0.03))
-    # 60 iterations for the intra-frame deformation of frame 0: on the small captures it never
-    # met the tolerance within 150 either, and the mesh after 60 was as close to the ground
-    # truth (BENCHMARKS.md, issue 3: the sample's frame-0 mesh at 60 and at 150 iterations).
-    initial_integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=60))
+    # The intra-frame deformation of frame 0 stops by the energy rule (core.deform: mean E_e
+    # without a new low by 0.5 % for 4 iterations; it returns the best iterate), within 60.
+    # The displacement rule was never met within 150 on the small captures; the sample's
+    # frame-0 mesh by the energy rule, after 60 and after 150 iterations is compared in
+    # BENCHMARKS.md (issue 3).
+    initial_integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(
+        max_iterations=60, energy_patience=4))
     vertices: int = 5000                 # frame-0 mesh vertex count (visual hull remeshed)
     hull_resolution: int = 96            # voxels along the hull's longest side
     hull_tolerance: int = 0              # cameras that may reject a hull voxel (bad masks)
@@ -219,7 +222,7 @@ def _initial_state(frame: Frame, settings: TrackerSettings, template=None):
          "vertices": int(len(V)), "faces": int(len(F)),
          "seconds": time.perf_counter() - t0, "stage_seconds": {"visual_hull": t_hull},
          "cameras": [c.name for c in frame.cameras]}
-    for k in ("iterations", "converged", "force_means", "E_e_mean"):
+    for k in ("iterations", "converged", "stopped_by", "best_iteration", "force_means", "E_e_mean"):
         if k in diag:
             d[k] = diag[k]
     d["silhouette_iou"] = _frame_iou(V, F, frame, settings.iou_supersample)

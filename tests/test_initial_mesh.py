@@ -50,6 +50,26 @@ def test_initial_mesh_converges_onto_the_sphere(scene):
     assert set(diag["timings"]) >= {"photometric", "silhouette", "smoothness", "refresh"}
 
 
+def test_energy_rule_stops_and_returns_the_best_iterate(scene):
+    """With energy_patience, the deformation stops once mean E_e has made no new low for that
+    many iterations, and hands back the positions at which it was lowest."""
+    V0, F = icosphere(3, 1.0)
+    rng = np.random.default_rng(0)
+    V0 = V0 * (1.06 + 0.01 * rng.standard_normal((len(V0), 1)))
+    seen = [V0.copy()]
+    s = IntegratorSettings(energy_patience=3, energy_tol=0.002, tol=0.0)   # no other rule
+    V, _, diag = initial_mesh(V0, F, scene, iterations=200, settings=s,
+                              callback=lambda i, X, d: seen.append(X.copy()) and False)
+    E, b = np.array(diag["energy"]), diag["best_iteration"]
+    assert diag["stopped_by"] == "energy" and diag["converged"] and diag["iterations"] < 200
+    assert len(E) == diag["iterations"] + 1 and b == len(E) - 4      # 3 without a new low
+    assert np.all(E[b + 1:] >= E[b] * (1 - 0.002)) and E[b] <= E.min() * (1 + 0.002)
+    assert E[b] < 0.5 * E[0]
+    np.testing.assert_array_equal(V, seen[b])          # the iterate E_e was measured at
+    after = _two_sided(V, F)
+    assert after[0] < 0.25 * _two_sided(V0, F)[0]
+
+
 def test_fit_template_from_a_shrunken_mesh(scene):
     V0, F = icosphere(3, 0.95)
     V, _, diag = fit_template(V0, F, scene, iterations=120)

@@ -341,6 +341,7 @@ def summarize_method(per_frame: list, extra: dict | None = None) -> dict:
 
 def _strip(diag: dict) -> dict:
     return {k: v for k, v in diag.items() if k in ("frame", "stage", "iterations", "converged",
+                                                   "stopped_by", "best_iteration",
                                                    "rigid_clusters", "textured_vertices",
                                                    "repulsion_pairs", "seconds", "stage_seconds")}
 
@@ -405,7 +406,8 @@ def bench_capture(data: CaptureData, settings, args, log=print) -> tuple[dict, d
     if "left_leg" in data.part_names and "right_leg" in data.part_names:
         out["legs"] = legs_section(data, frames, Vs, F, binding, hulls)
     out["seconds"] = time.perf_counter() - t_start
-    return out, {"V": Vs, "F": F, "frames": done, "binding": binding, "seconds": run["seconds"]}
+    return out, {"V": Vs, "F": F, "frames": done, "binding": binding, "seconds": run["seconds"],
+                 "diagnostics": run["diagnostics"]}
 
 
 def gt_motion(data: CaptureData, frames) -> dict:
@@ -516,7 +518,7 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
     from elastic_mesh_capture.core.capture import Rig
     from elastic_mesh_capture.core.forces.photometric import photometric_energy
     from elastic_mesh_capture.core.initial_mesh import initial_mesh
-    from elastic_mesh_capture.core.forces import ForceWeights
+    from elastic_mesh_capture.core.forces import ForceWeights, Frame, View
     from elastic_mesh_capture.core.mesh import edge_lengths, vertex_normals
     from elastic_mesh_capture.core.metrics import surface_distance
     from elastic_mesh_capture.core.visibility import visible_vertices
@@ -538,13 +540,16 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
 
         from elastic_mesh_capture.core.tracker import initial_state
 
-        long_its = 150
-        st_long = dataclasses.replace(settings, initial_integrator=dataclasses.replace(
-            settings.initial_integrator, max_iterations=long_its))
-        V150, F150, _ = initial_state(fr, st_long)
+        fixed = []
+        for its in (60, 150):          # the energy rule off: every iteration up to the cap
+            st_fixed = dataclasses.replace(settings, initial_integrator=dataclasses.replace(
+                settings.initial_integrator, max_iterations=its, energy_patience=0))
+            Vi, Fi, _ = initial_state(fr, st_fixed)
+            fixed.append((f"frame-0 mesh ({its} iterations, no energy rule)", (Vi, Fi)))
+        d0 = sample_run["diagnostics"][0]
         meshes = (("raw visual hull", (Vh, Fh)),
-                  (f"frame-0 mesh ({settings.initial_integrator.max_iterations} iterations, default)", (V0, F0)),
-                  (f"frame-0 mesh ({long_its} iterations)", (V150, F150)))
+                  (f"frame-0 mesh (default: energy rule, {d0.get('iterations')} iterations, "
+                   f"best {d0.get('best_iteration')})", (V0, F0)), *fixed)
         for name, (V, F) in meshes:
             sd = surface_distance(V, F, Vgt, sample.F_gt)
             vis = visible_vertices(V, F, fr.cameras, scale=settings.visibility_scale)
@@ -579,8 +584,11 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
                                             args.repeat)
 
         def hull_and_initial():
+            # fresh views every run: their cached distance transforms and image derivatives
+            # are part of the cost
+            fresh = Frame(dome.number, [View(v.camera, v.image, v.mask) for v in dome.views])
             Vh, Fh = visual_hull_mesh(masks, rig, target_vertices=20000, resolution=100)
-            return initial_mesh(Vh, Fh, dome, weights=ForceWeights.intra_frame(),
+            return initial_mesh(Vh, Fh, fresh, weights=ForceWeights.intra_frame(),
                                 iterations=settings.initial_integrator.max_iterations,
                                 settings=settings.initial_integrator,
                                 visibility={"scale": settings.visibility_scale})
@@ -590,6 +598,8 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
                         "hull_vertices": int(len(vol[0])),
                         "hull_initial_seconds": t_init, "hull_initial_runs": ts_init,
                         "initial_vertices": int(len(res[0])), "cameras": len(rig),
+                        "initial_iterations": res[2].get("iterations"),
+                        "initial_stopped_by": res[2].get("stopped_by"),
                         "resolution": [rig[0].width, rig[0].height]}
     out["seconds"] = time.perf_counter() - t0
     return out
@@ -863,7 +873,8 @@ def build_report(results: dict) -> str:
                   f"- visual hull (carve + mesh) at 1 % of the height per voxel: {sp['hull_1pct_seconds']:.2f} s "
                   f"(runs {', '.join(f'{t:.2f}' for t in sp['hull_runs'])}) -> "
                   f"**{'PASS' if sp['hull_1pct_seconds'] < 2 else 'FAIL'}** (< 2 s)",
-                  f"- visual hull + remesh + initial mesh at {sp['initial_vertices']} vertices: "
+                  f"- visual hull + remesh + initial mesh at {sp['initial_vertices']} vertices "
+                  f"({sp.get('initial_iterations')} iterations, stopped by {sp.get('initial_stopped_by')}): "
                   f"{sp['hull_initial_seconds']:.1f} s (runs {', '.join(f'{t:.1f}' for t in sp['hull_initial_runs'])}) -> "
                   f"**{'PASS' if sp['hull_initial_seconds'] < 10 else 'FAIL'}** (< 10 s)", ""]
         if "check_visual_hull" in i3:
