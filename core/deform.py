@@ -232,7 +232,7 @@ class ForceModel:
         if len(frame.views) == 0 and (w["photometric"] or w["silhouette"]):
             raise ValueError(f"frame {frame.number}: no camera views to deform against")
 
-    def _smooth(self, f, passes):
+    def smooth(self, f, passes):
         """Average a per-vertex field over each vertex's closed 1-ring, ``passes`` times.
 
         F_e is estimated per vertex from a patch one edge wide, and its tangential part is
@@ -291,7 +291,7 @@ class ForceModel:
                 V, normals, self.frame.views, state.visible, self.edge_length,
                 reference=self.reference, **self.photometric_kw)
             if self.photometric_smoothing > 0:
-                out["photometric"] = self._smooth(out["photometric"], self.photometric_smoothing)
+                out["photometric"] = self.smooth(out["photometric"], self.photometric_smoothing)
             self._time("photometric", t0)
         if w["silhouette"]:
             t0 = time.perf_counter()
@@ -416,8 +416,7 @@ class _ContactGuard:
 
 
 def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
-           force_hook: Callable | None = None, callback: Callable | None = None,
-           guess=None) -> DeformResult:
+           force_hook: Callable | None = None, callback: Callable | None = None) -> DeformResult:
     """Deform ``V`` until the forces of ``model`` are in equilibrium (Sec. 2.4 step 4).
 
     Parameters
@@ -432,10 +431,6 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
         iteration's ``E_e`` when F_e is on.
     callback : callable, optional
         ``callback(iteration, V, max_displacement)`` after each iteration; returning True stops.
-    guess : (n, 3) float64, optional
-        Positions to start iterating from instead of ``V`` (a warm start); the contact guard
-        first sends the vertices of any faces it makes intersect back to ``V``, which must be
-        intersection-free for that. Divergence is still measured from ``V``.
 
     Returns
     -------
@@ -450,10 +445,10 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
     Runs with the BLAS libraries limited to one thread (:func:`core.threads.blas_threads`).
     """
     with blas_threads():
-        return _deform(V, model, settings, force_hook, callback, guess)
+        return _deform(V, model, settings, force_hook, callback)
 
 
-def _deform(V, model, settings, force_hook, callback, guess=None) -> DeformResult:
+def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     s = settings or IntegratorSettings()
     V = np.array(V, dtype=np.float64)
     V_start = V.copy()
@@ -468,8 +463,6 @@ def _deform(V, model, settings, force_hook, callback, guess=None) -> DeformResul
     quiet = 0
     result = DeformResult(V, 0, False)
     guard = _ContactGuard(V, model.F, s)
-    if guess is not None:
-        V, u = guard(np.array(guess, dtype=np.float64).reshape(V.shape), u)
     raw, extra = {}, {}
     best_E, best_V, since_best = np.inf, None, 0
     for it in range(int(s.max_iterations)):
