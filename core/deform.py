@@ -133,6 +133,7 @@ class IntegratorSettings:
     collision_passes: int = 8
     energy_patience: int = 0
     energy_tol: float = 0.005
+    fresh_scale: str = ""                # forces normalised afresh (core.forces; tracking: F_s)
 
 
 @dataclass
@@ -457,7 +458,7 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     L0max = float(np.linalg.norm(V[E[:, 1]] - V[E[:, 0]], axis=1).max())
     diag = float(np.linalg.norm(V.max(0) - V.min(0)))
     u = np.zeros_like(V)
-    norm = ForceNormalizer(s.percentile)
+    norm = ForceNormalizer(s.percentile, fresh=s.fresh_scale)
     t_start = time.perf_counter()
     state = None
     quiet = 0

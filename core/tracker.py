@@ -86,7 +86,9 @@ class TrackerSettings:
     # captures 40 iterations tracked as well as 80 (worst-frame drift within 0.05 % of the
     # height, minimum IoU within 0.01; the ablation row "80 iterations" in BENCHMARKS.md) at
     # half the cost.
-    integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(max_iterations=40, tol=0.03))
+    # fresh_scale: F_s normalised afresh at every iteration (core.forces, "F_s afresh").
+    integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(
+        max_iterations=40, tol=0.03, fresh_scale="silhouette"))
     # The intra-frame deformation of frame 0 stops by the energy rule (core.deform: mean E_e
     # without a new low by 0.5 % for 4 iterations; it returns the best iterate), within 60.
     # The displacement rule was never met within 150 on the small captures; the sample's

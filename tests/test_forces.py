@@ -273,3 +273,18 @@ def test_drift_dead_zone_silences_the_flow_near_its_end():
     # outside it the pull keeps its direction and loses exactly the dead zone's share
     for i, dist in ((1, 0.7), (2, 1.0)):
         np.testing.assert_allclose(g[i], g0[i] * (1 - 0.5 / dist), atol=1e-12)
+
+
+def test_normalizer_fresh_forces_are_rescaled_every_call():
+    """A force listed in ``fresh`` is divided by its own current scale at every call; the
+    others keep the running maximum."""
+    from elastic_mesh_capture.core.forces import ForceNormalizer
+
+    big, small = np.full((20, 3), 2.0), np.full((20, 3), 0.2)
+    n = ForceNormalizer(100.0, fresh="silhouette")
+    n("silhouette", big), n("photometric", big)
+    s, p = n("silhouette", small), n("photometric", small)
+    np.testing.assert_allclose(np.linalg.norm(s, axis=1), 1.0)
+    np.testing.assert_allclose(np.linalg.norm(p, axis=1), 0.1)
+    zero = n("silhouette", np.zeros((20, 3)))
+    assert np.all(zero == 0)                         # nothing to amplify

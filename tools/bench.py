@@ -455,6 +455,8 @@ def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print
     variants["no F_e smoothing"] = dataclasses.replace(settings, photometric_smoothing=0)
     variants["no contact guard"] = dataclasses.replace(
         settings, integrator=dataclasses.replace(settings.integrator, collision_every=0))
+    variants["F_s running scale"] = dataclasses.replace(
+        settings, integrator=dataclasses.replace(settings.integrator, fresh_scale=""))
     variants["80 iterations"] = dataclasses.replace(
         settings, integrator=dataclasses.replace(settings.integrator, max_iterations=80))
     t0 = time.perf_counter()

@@ -33,6 +33,20 @@ few larger vectors to length 1, so that every normalised force still has largest
 the paper asks) while the bulk is not crushed by outliers. ``percentile=100`` is the paper's
 literal rule. Non-zero entries only: the sparse forces (F_s acts on contour generators, F_r on a
 few pairs) keep their scale.
+
+F_s afresh (a third choice, while tracking). The tracker normalises F_s afresh at every
+iteration (``fresh``; the integrator's ``fresh_scale``), not by its running maximum. Its raw size is the distance of the
+contour generators' projections from the observed contour: pixels at the start of a frame, a
+fraction of a pixel once the mesh fits. Against the running maximum it faded to a small part of
+its weight after the first iterations and stopped pulling while F_e's noise did not fade, so
+the mesh settled a few pixels off the silhouettes. Afresh it pulls with its full weight on every
+contour generator still outside the tolerance (0.75 px), and is zero, not amplified, on those
+within it. The price: contour generators near the tolerance keep moving by a few hundredths
+of an edge length, so the displacement rule is not met (frame 0, which stops by it or by the
+energy rule, keeps the running maximum; there it made no difference). On the small captures (10 frames, from the same
+frame-0 mesh) it lowered the worst mean drift from 0.84 to 0.80 % (sample), kept it at 1.60 %
+(kimono) and lowered it from 1.40 to 1.16 % (crossing); the smallest IoU rose from 0.972 to
+0.974, 0.916 to 0.920 and 0.864 to 0.881. BENCHMARKS.md: the ablation row "F_s running scale".
 """
 from __future__ import annotations
 
@@ -251,13 +265,17 @@ class ForceNormalizer:
     running : bool
         Keep the running maximum of the scale over calls (default); False renormalises afresh
         at every call.
+    fresh : iterable of str or comma-separated str
+        Forces renormalised afresh at every call even when ``running`` (see the module
+        docstring: F_s).
     """
 
-    def __init__(self, percentile: float = 95.0, running: bool = True):
+    def __init__(self, percentile: float = 95.0, running: bool = True, fresh=()):
         if not 0 < percentile <= 100:
             raise ValueError(f"percentile must be in (0, 100], got {percentile}")
         self.percentile = float(percentile)
         self.running = bool(running)
+        self.fresh = set(fresh.split(",") if isinstance(fresh, str) else fresh) - {""}
         self.scales: dict[str, float] = {}
 
     def reset(self):
@@ -275,7 +293,8 @@ class ForceNormalizer:
         f = np.asarray(f, dtype=np.float64)
         m = self.scale_of(f)
         if np.isfinite(m):
-            self.scales[name] = max(self.scales.get(name, 0.0), m) if self.running else m
+            run = self.running and name not in self.fresh
+            self.scales[name] = max(self.scales.get(name, 0.0), m) if run else m
         g = normalize_max(f, self.scales.get(name, 0.0))
         mag = np.sqrt((g * g).sum(1))
         over = mag > 1.0
