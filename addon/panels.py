@@ -158,6 +158,7 @@ class EMC_PT_initial_mesh(_Stage, bpy.types.Panel):
         if i.source == 'HULL':
             col.prop(i, "hull_resolution")
             col.prop(i, "hull_tolerance")
+            col.prop(i, "volume")
         col.prop(i, "iterations")
         col.prop(i, "texture_size")
         reason = stages.initial_mesh_reason(context)

@@ -27,7 +27,8 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
-__all__ = ["EMC_PG_settings", "tracker_settings", "silhouette_settings", "track_frames"]
+__all__ = ["EMC_PG_settings", "tracker_settings", "silhouette_settings", "track_frames",
+           "volume_bounds"]
 
 
 class EMC_PG_silhouette(bpy.types.PropertyGroup):
@@ -99,6 +100,14 @@ class EMC_PG_initial(bpy.types.PropertyGroup):
         name="Hull Resolution",
         description="Voxels along the visual hull's longest side (finest level)",
         default=96, min=16, soft_max=512)
+    volume: PointerProperty(
+        name="Capture Volume",
+        description="Mesh object (a box, say) whose bounding box clips every visual hull: the "
+                    "floor, or the studio's volume. Without it the volume is found from the "
+                    "silhouettes, and with every camera above the performer the space under "
+                    "them that the body hides in all views survives the carve",
+        type=bpy.types.Object,
+        poll=lambda self, obj: obj.type == 'MESH')
     hull_tolerance: IntProperty(
         name="Hull Tolerance",
         description="Cameras that may reject a voxel before it is carved away (tolerates bad "
@@ -290,11 +299,25 @@ def silhouette_settings(settings):
                               key=s.key.lower(), key_threshold=_f(s.key_threshold))
 
 
-def tracker_settings(settings):
+def volume_bounds(obj, root=None):
+    """World bounding box of ``obj`` (its 8 bound-box corners through ``matrix_world``) in the
+    capture's calibration coordinates (through the capture root's inverse), as
+    ``[[x0, y0, z0], [x1, y1, z1]]``."""
+    import numpy as np
+
+    M = np.array(obj.matrix_world)
+    if root is not None:
+        M = np.array(root.matrix_world.inverted()) @ M
+    P = np.array([tuple(c) for c in obj.bound_box], dtype=np.float64) @ M[:3, :3].T + M[:3, 3]
+    return [P.min(0).tolist(), P.max(0).tolist()]
+
+
+def tracker_settings(settings, root=None):
     """``scene.emc`` -> :class:`core.tracker.TrackerSettings`.
 
     Every field the sidebar shows is copied; the rest keep core's defaults (so the UI and the
-    headless command track alike when they set the same properties).
+    headless command track alike when they set the same properties). ``root`` is the capture
+    root (calibration coordinates) for the Capture Volume.
     """
     import dataclasses
 
@@ -312,6 +335,7 @@ def tracker_settings(settings):
                                                max_iterations=int(i.iterations)),
         vertices=int(i.vertices), hull_resolution=int(i.hull_resolution),
         hull_tolerance=int(i.hull_tolerance), flow_hull_resolution=int(t.flow_hull_resolution),
+        hull_bounds=volume_bounds(i.volume, root) if i.volume is not None else None,
         visibility_scale=_f(t.visibility_scale), classify_motion=bool(t.classify_motion),
         stiffen=_f(t.stiffen), texture_propagation=bool(t.texture_propagation),
         texture_threshold=_f(t.texture_threshold),

@@ -134,6 +134,33 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     assert "silhouette" in EMC_PG_settings.bl_rna.properties
 
 
+def test_capture_volume_reaches_core_in_calibration_coordinates(addon):
+    """The Capture Volume object's box, moved into the capture root's (calibration) frame,
+    becomes TrackerSettings.hull_bounds."""
+    import mathutils
+
+    from elastic_mesh_capture.addon.properties import tracker_settings
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    me = bpy.data.meshes.new("box")
+    me.from_pydata([(x, y, z) for x in (-1, 1) for y in (-2, 2) for z in (0, 3)], [], [])
+    box = bpy.data.objects.new("Volume", me)
+    scene.collection.objects.link(box)
+    box.location = (10.0, 0.0, 0.0)
+    root = bpy.data.objects.new("root", None)
+    scene.collection.objects.link(root)
+    # calibration -> Blender: a quarter turn about x (y up in the calibration), then 2x
+    root.matrix_world = mathutils.Matrix.Rotation(np.pi / 2, 4, 'X') @ mathutils.Matrix.Scale(2.0, 4)
+    scene.emc.initial.volume = box
+    bpy.context.view_layer.update()
+    lo, hi = np.array(tracker_settings(scene.emc, root).hull_bounds)
+    # world x 9..11, y -2..2, z 0..3 -> calibration: x/2, z/2 (y_cal = z_world), -y/2 (z_cal)
+    np.testing.assert_allclose(lo, [4.5, 0.0, -1.0], atol=1e-6)
+    np.testing.assert_allclose(hi, [5.5, 1.5, 1.0], atol=1e-6)
+    assert tracker_settings(scene.emc).hull_bounds == [[9.0, -2.0, 0.0], [11.0, 2.0, 3.0]]
+
+
 # -- no capture ------------------------------------------------------------------------------
 def test_panels_without_capture(addon):
     panels, _, _ = _mods()

@@ -88,7 +88,7 @@ def build_initial(context, frame_number: int):
     cap = stages.scene_capture(scene)
     loader = FrameLoader(cap, silhouette_settings(scene.emc))
     frame = loader.frame(frame_number)
-    settings = tracker_settings(scene.emc)
+    settings = tracker_settings(scene.emc, stages.capture_root(scene))
     V, F, diag = initial_state(frame, settings, _template(context))
     out = {"V": V, "F": F, "diagnostics": diag, "uv": None, "texture": None,
            "warnings": list(loader.warnings)}

@@ -145,7 +145,7 @@ def prepare(context) -> TrackJob:
     cap = stages.scene_capture(scene)
     loader = FrameLoader(cap, silhouette_settings(scene.emc))
     return TrackJob(obj.name, start, list(range(start + 1, b + 1)), loader,
-                    tracker_settings(scene.emc), resume)
+                    tracker_settings(scene.emc, stages.capture_root(scene)), resume)
 
 
 def summary(job: TrackJob) -> tuple[set, str, str]:
