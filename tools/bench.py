@@ -213,7 +213,11 @@ def legs_metrics(V, F, labels, data: CaptureData, frame, z_cut: float) -> dict:
     A = V[(labels == li) & (V[:, 2] < z_cut)]
     B = V[(labels == ri) & (V[:, 2] < z_cut)]
     gap = float(cKDTree(B).query(A)[0].min()) / data.height if len(A) and len(B) else float("nan")
-    return {"gap": gap, "components": components_below(V, F, z_cut)}
+    out = {"gap": gap, "components": components_below(V, F, z_cut)}
+    if "pelvis" in data.part_names:       # the crotch: the lowest vertex tied to the pelvis
+        pel = labels == data.part_names.index("pelvis")
+        out["crotch"] = float(V[pel, 2].min()) if pel.any() else float("nan")
+    return out
 
 
 def gt_leg_gap(data: CaptureData, frame, z_cut: float) -> float:
@@ -428,9 +432,12 @@ def legs_section(data: CaptureData, frames, Vs, F, binding, hulls) -> dict:
     for i, f in enumerate(frames):
         r = {"frame": int(f), "gt_gap": gt_leg_gap(data, f, z_cut),
              "hull_components": components_below(hulls[i][0], hulls[i][1], z_cut)}
+        if pel is not None:
+            r["gt_crotch"] = float(data.gt(f)[data.part == pel, 2].min())
         if i < len(Vs):
             m = legs_metrics(Vs[i], F, labels, data, f, z_cut)
-            r.update(track_gap=m["gap"], track_components=m["components"])
+            r.update(track_gap=m["gap"], track_components=m["components"],
+                     track_crotch=m.get("crotch"))
         rows.append(r)
     return {"z_cut": z_cut, "frames": rows}
 
@@ -735,11 +742,16 @@ def acceptance(cap: dict) -> list[str]:
 def legs_table(legs: dict, height: float) -> list[str]:
     L = [f"Below z = {legs['z_cut']:.3f} (just under the pelvis): the ground truth's leg gap, the "
          "number of connected pieces of the per-frame hull there, and the tracked mesh's pieces and "
-         "the gap between its left- and right-leg vertices (labelled at frame 0 through the binding).",
-         "", "| frame | GT gap | hull pieces | tracked pieces | tracked gap |", "|---|---|---|---|---|"]
+         "the gap between its left- and right-leg vertices (labelled at frame 0 through the binding); "
+         "and the crotch's height (the lowest pelvis point of the ground truth, the lowest vertex "
+         "tied to the pelvis on the tracked mesh), which tells a web between the legs (the "
+         "tracked crotch drawn down below the cut) from legs that touch.",
+         "", "| frame | GT gap | hull pieces | tracked pieces | tracked gap | crotch GT | crotch tracked |",
+         "|---|---|---|---|---|---|---|"]
     for r in legs["frames"]:
         L.append(f"| {r['frame']} | {_pct(r['gt_gap'])} | {r['hull_components']} | "
-                 f"{r.get('track_components', 'n/a')} | {_pct(r.get('track_gap'))} |")
+                 f"{r.get('track_components', 'n/a')} | {_pct(r.get('track_gap'))} | "
+                 f"{_num(r.get('gt_crotch'), '{:.3f}')} | {_num(r.get('track_crotch'), '{:.3f}')} |")
     fused = [r["frame"] for r in legs["frames"] if r["hull_components"] < 2]
     apart = [r["frame"] for r in legs["frames"] if r["hull_components"] < 2 and
              r.get("track_components", 0) >= 2 and (r.get("track_gap") or 0) > 0]
