@@ -35,7 +35,11 @@ have it is recorded at every iteration; when it has not reached a new low (by ``
 and returns the iterate with the lowest mean E_e. 0.5 % is the noise of the mean once it has
 levelled off (consecutive values on dome-lkB differ by 0.5 to 1 %: visibility refreshes and
 F_e's own noise); on the small sample, kimono and dome-lkB, patience 4 with 0.5 % and
-patience 5 with 0.2 % gave frame-0 meshes within 0.005 % of the height of each other. The forces are normalised per iteration, so Eq. (1) has no
+patience 5 with 0.2 % gave frame-0 meshes within 0.005 % of the height of each other. It is
+not free for tracking: from the energy-rule frame-0 mesh rather than the 60-iteration one,
+worst drift over the full-size captures rose from 1.42 to 1.46 % (kimono-full) and from 2.60
+to 2.83 % (crossing-full) (measured with the tracker's defaults; the 10 s budget of frame 0
+on dome-lkB decided). The forces are normalised per iteration, so Eq. (1) has no
 total energy to watch, and on real footage the displacement rule is met late or never: F_e's
 noise keeps a few vertices moving while the mesh has long stopped improving. On dome-lkB
 (20 cameras, 20k vertices) mean E_e fell from 1.83 to 1.39 within 8 iterations, hovered

@@ -46,7 +46,10 @@ of an edge length, so the displacement rule is not met (frame 0, which stops by 
 energy rule, keeps the running maximum; there it made no difference). On the small captures (10 frames, from the same
 frame-0 mesh) it lowered the worst mean drift from 0.84 to 0.80 % (sample), kept it at 1.60 %
 (kimono) and lowered it from 1.40 to 1.16 % (crossing); the smallest IoU rose from 0.972 to
-0.974, 0.916 to 0.920 and 0.864 to 0.881. BENCHMARKS.md: the ablation row "F_s running scale".
+0.974, 0.916 to 0.920 and 0.864 to 0.881. On the full-size captures (same frame-0 mesh, the
+60-iteration one of the time) it lowered crossing-full's worst drift from 3.66 to 2.60 % (IoU
+0.802 to 0.856) and raised kimono-full's from 1.35 to 1.42 % (IoU 0.925 to 0.905): a net
+gain, not a free one. BENCHMARKS.md: the ablation row "F_s running scale".
 """
 from __future__ import annotations
 
