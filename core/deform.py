@@ -32,21 +32,21 @@ Energy rule (optional, ``energy_patience`` > 0; on for the intra-frame deformati
 see :class:`core.tracker.TrackerSettings`): with F_e on, the mean E_e over the vertices that
 have it is recorded at every iteration; when it has not reached a new low (by ``energy_tol``,
 0.5 %, relative) for ``energy_patience`` (4 for frame 0) iterations, the deformation stops
-and returns the iterate with the lowest mean E_e. 0.5 % is the noise of the mean once it has
-levelled off (consecutive values on dome-lkB differ by 0.5 to 1 %: visibility refreshes and
-F_e's own noise); on the small sample, kimono and dome-lkB, patience 4 with 0.5 % and
-patience 5 with 0.2 % gave frame-0 meshes within 0.005 % of the height of each other. It is
-not free for tracking: from the energy-rule frame-0 mesh rather than the 60-iteration one,
-worst drift over the full-size captures rose from 1.42 to 1.46 % (kimono-full) and from 2.60
-to 2.83 % (crossing-full) (measured with the tracker's defaults; the 10 s budget of frame 0
-on dome-lkB decided). The forces are normalised per iteration, so Eq. (1) has no
-total energy to watch, and on real footage the displacement rule is met late or never: F_e's
-noise keeps a few vertices moving while the mesh has long stopped improving. On dome-lkB
-(20 cameras, 20k vertices) mean E_e fell from 1.83 to 1.39 within 8 iterations, hovered
-at 1.37-1.40 until about 30 and then rose slowly (1.44 at 60); on the small sample the frame-0 mesh after 15 iterations was
-as close to the ground truth as after 60 (BENCHMARKS.md, issue 3). For tracking, with F_d
-driving large motions, the rule stopped too early (small kimono: 1.68 % worst drift against
-1.54 %), so the tracker keeps the displacement rule.
+and returns the iterate with the lowest mean E_e. Why: the forces are normalised per
+iteration, so Eq. (1) has no total energy to watch, and on real footage the displacement rule
+is met late or never (F_e's noise keeps a few vertices moving while the mesh has long stopped
+improving). On dome-lkB (20 cameras, 20k vertices) mean E_e fell from 1.83 to 1.39 within 8
+iterations, hovered at 1.37-1.40 until about 30 and then rose slowly (1.44 at 60); on the
+small sample the frame-0 mesh after 15 iterations was as close to the ground truth as after
+60 (BENCHMARKS.md, issue 3). 0.5 % is the noise of the mean once it has levelled off
+(consecutive values on dome-lkB differ by 0.5 to 1 %: visibility refreshes and F_e's own
+noise); on the small sample, kimono and dome-lkB, patience 4 with 0.5 % and patience 5 with
+0.2 % gave frame-0 meshes within 0.005 % of the height of each other. The cost: tracked from
+the energy-rule frame-0 mesh rather than the 60-iteration one, the worst drift on the
+full-size captures rose from 1.42 to 1.46 % (kimono-full) and from 2.60 to 2.83 %
+(crossing-full), with the tracker's defaults; the 10 s budget of frame 0 on dome-lkB decided.
+The tracker itself keeps the displacement rule: with F_d driving large motions the energy
+rule stopped too early (small kimono: 1.68 % worst drift against 1.60 %).
 
 Divergence: non-finite positions, an edge longer than ``divergence_stretch`` (5) times the
 longest edge at the start, or a vertex farther than ``divergence_travel`` (0.5) times the

@@ -431,8 +431,10 @@ def visual_hull(masks, rig: Rig, voxel_size: float | None = None, resolution: in
     tolerance : int
         A point survives when at most this many cameras reject it.
     bounds : ((3,), (3,)) array_like, optional
-        World box ``(lo, hi)`` to carve in; the hull is clipped to it. Default: found from the
-        silhouette cones (:func:`hull_bounds`), then tightened by a coarse carve.
+        World box ``(lo, hi)`` that clips the hull (a constraint: the carve runs in its
+        intersection with the automatic box, or in it alone when that cannot be found).
+        Default: found from the silhouette cones (:func:`hull_bounds`); either way then
+        tightened by a coarse carve.
     frame : int, optional
         Frame number, only used in error messages.
 
@@ -458,6 +460,19 @@ def visual_hull(masks, rig: Rig, voxel_size: float | None = None, resolution: in
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi > lo)):
             raise HullError(f"bounds must be finite with lo < hi, got {lo.tolist()} {hi.tolist()}")
         box = (lo.copy(), hi.copy())
+        # a constraint, not a replacement: carve in its intersection with the cones' box (a
+        # generous box, or one that only sets the floor, then works as well as a tight one)
+        try:
+            alo, ahi = hull_bounds(masks, rig, k, frame)
+        except HullError as err:
+            if "do not intersect" in str(err):
+                raise
+            alo, ahi = lo, hi                # no automatic bounds (too many subsets, say)
+        lo, hi = np.maximum(lo, alo), np.minimum(hi, ahi)
+        if not np.all(hi > lo):
+            raise HullError(f"empty visual hull: the given bounds {box[0].tolist()} - "
+                            f"{box[1].tolist()} miss the silhouette cones' box {alo.tolist()} - "
+                            f"{ahi.tolist()}" + (f" (frame {frame})" if frame is not None else ""))
     views = _Views(masks, rig)
     lo, hi = _coarse_box(views, lo, hi, k, rig, frame)
     if voxel_size is None:

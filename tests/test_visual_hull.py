@@ -197,6 +197,13 @@ def test_given_bounds_clip_the_hull(rig, masks, hull):
     np.testing.assert_allclose(V[:, 2].max(), V0[:, 2].max(), atol=0.02)
     with pytest.raises(HullError, match="lo < hi"):
         visual_hull(masks, rig, bounds=(hi, lo))
+    # a generous box that only sets the floor gives the same hull as a tight one
+    V2, F2 = hull_mesh(visual_hull(masks, rig, resolution=40,
+                                   bounds=([-1e3, -1e3, -0.3], [1e3, 1e3, 1e3])))
+    np.testing.assert_allclose(V2.min(0), V.min(0), atol=0.02)
+    np.testing.assert_allclose(V2.max(0), V.max(0), atol=0.02)
+    with pytest.raises(HullError, match="miss the silhouette cones"):
+        visual_hull(masks, rig, bounds=([5.0, 5.0, 5.0], [6.0, 6.0, 6.0]))
 
 
 def test_empty_hull(rig, masks):
