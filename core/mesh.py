@@ -488,14 +488,11 @@ def _min_duplicates(E, w, n):
 
 
 # -- self-intersections ----------------------------------------------------------------------
-def _pairs_in_cells(cell_ids, tri_ids, tags=None):
-    """All pairs of triangles listed in the same cell; inputs are flat (cell, triangle) entries.
-
-    Returns the two triangles and the cell of every pair, and, with ``tags`` (one per entry),
-    the two entries' tags.
-    """
+def _pairs_in_cells(cell_ids, tri_ids, tags):
+    """All pairs of triangles listed in the same cell; inputs are flat (cell, triangle, tag)
+    entries. Returns the two triangles of every pair and the two entries' tags."""
     order = np.argsort(cell_ids, kind="stable")
-    cell_ids, tri_ids = cell_ids[order], tri_ids[order]
+    cell_ids, tri_ids, tags = cell_ids[order], tri_ids[order], tags[order]
     bounds = np.flatnonzero(np.diff(cell_ids)) + 1
     start = np.concatenate([[0], bounds])
     stop = np.concatenate([bounds, [len(cell_ids)]])
@@ -506,15 +503,11 @@ def _pairs_in_cells(cell_ids, tri_ids, tags=None):
     total = int(n_after.sum())
     if total == 0:
         e = np.zeros(0, dtype=np.int64)
-        return (e, e, e) if tags is None else (e, e, e, e, e)
+        return e, e, tags[:0], tags[:0]
     first = np.repeat(pos, n_after)
     offs = np.arange(total) - np.repeat(np.cumsum(n_after) - n_after, n_after)
     second = first + 1 + offs
-    out = (tri_ids[first], tri_ids[second], cell_ids[first])
-    if tags is None:
-        return out
-    tags = tags[order]
-    return out + (tags[first], tags[second])
+    return tri_ids[first], tri_ids[second], tags[first], tags[second]
 
 
 def _orient(a, b, c, d):
@@ -612,7 +605,7 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
     # a bit per axis and entry ("the face starts in this cell"), or-ed over the pair.
     start = ((cx == ilo[tri, 0]).astype(np.uint8) | ((cy == ilo[tri, 1]).astype(np.uint8) << 1)
              | ((cz == ilo[tri, 2]).astype(np.uint8) << 2))
-    i, j, _, si, sj = _pairs_in_cells(cell, tri, start)
+    i, j, si, sj = _pairs_in_cells(cell, tri, start)
     home = (si | sj) == 7
     i, j = i[home], j[home]
     # then drop pairs whose boxes do not overlap in world units

@@ -19,7 +19,8 @@ import numpy as np
 
 __all__ = ["SilhouetteError", "to_float", "mask_from_image", "chroma_key", "BackgroundModel",
            "subtract_background", "median_plate", "clean_mask", "contour_pixels",
-           "distance_to_contour", "check_mask", "FOREGROUND", "BACKGROUND", "SHADOW", "HIGHLIGHT"]
+           "distance_to_contour", "full_size_lookup", "check_mask", "FOREGROUND", "BACKGROUND",
+           "SHADOW", "HIGHLIGHT"]
 
 FOREGROUND, BACKGROUND, SHADOW, HIGHLIGHT = 0, 1, 2, 3
 
@@ -393,14 +394,21 @@ def distance_to_contour(mask, exact: bool = False, camera=None, frame=None,
             near += np.array([x0, y0], np.int32)          # back in full-image coordinates
             if crop:
                 return _offset_distance(near, x0, y0), near, (int(x0), int(y0))
-            # full size by clamping every pixel into the box (edge padding)
-            nearest = np.pad(near, ((y0, H - y1), (x0, W - x1), (0, 0)), mode="edge")
-            return _offset_distance(nearest), nearest
-    if crop:
-        nearest = _nearest_contour_pixel(c, exact)
-        return _offset_distance(nearest), nearest, (0, 0)
+            return full_size_lookup(near, (x0, y0), (H, W))
     nearest = _nearest_contour_pixel(c, exact)
-    return _offset_distance(nearest), nearest
+    out = (_offset_distance(nearest), nearest)
+    return out + ((0, 0),) if crop else out
+
+
+def full_size_lookup(nearest, origin, shape):
+    """A cropped :func:`distance_to_contour` result ``nearest`` (h, w, 2) whose pixel (0, 0) is
+    image pixel ``origin`` ``(x0, y0)``, as the full-size ``(dist, nearest)`` of an image of
+    ``shape`` ``(H, W)``: every pixel takes the contour pixel of the nearest pixel of the box
+    (edge padding), at its exact distance."""
+    (x0, y0), (H, W) = origin, shape
+    h, w = nearest.shape[:2]
+    full = np.pad(nearest, ((y0, H - y0 - h), (x0, W - x0 - w), (0, 0)), mode="edge")
+    return _offset_distance(full), full
 
 
 def _nearest_contour_pixel(c, exact):

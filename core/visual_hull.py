@@ -74,6 +74,10 @@ class HullError(ValueError):
     """Bad input to the visual hull, or an empty hull; the message names the camera/frame."""
 
 
+class _NoAutomaticBounds(HullError):
+    """The silhouettes give no finite box (too few cameras, too many subsets): pass bounds=."""
+
+
 @dataclass
 class HullVolume:
     """A carved visual hull on a regular grid.
@@ -318,8 +322,8 @@ def _lp_box(A, b):
             if r.status == 2:
                 return None
             if r.status == 3:
-                raise HullError("the silhouette cones do not bound a finite volume (cameras "
-                                "too few or parallel); pass bounds=")
+                raise _NoAutomaticBounds("the silhouette cones do not bound a finite volume "
+                                         "(cameras too few or parallel); pass bounds=")
             if r.status != 0:
                 raise HullError(f"bounding-volume linear program failed: {r.message}")
             (lo if sign > 0 else hi)[axis] = r.x[axis]
@@ -360,8 +364,8 @@ def hull_bounds(masks, rig: Rig, tolerance: int = 0, frame=None):
     from math import comb
 
     if comb(n, k) > 500:
-        raise HullError(f"tolerance {k} with {n} cameras: too many camera subsets for automatic "
-                        "bounds; pass bounds=")
+        raise _NoAutomaticBounds(f"tolerance {k} with {n} cameras: too many camera subsets for "
+                                 "automatic bounds; pass bounds=")
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     for left_out in itertools.combinations(range(n), k):
         use = [i for i in range(n) if i not in left_out]
@@ -464,10 +468,8 @@ def visual_hull(masks, rig: Rig, voxel_size: float | None = None, resolution: in
         # generous box, or one that only sets the floor, then works as well as a tight one)
         try:
             alo, ahi = hull_bounds(masks, rig, k, frame)
-        except HullError as err:
-            if "do not intersect" in str(err):
-                raise
-            alo, ahi = lo, hi                # no automatic bounds (too many subsets, say)
+        except _NoAutomaticBounds:
+            alo, ahi = lo, hi
         lo, hi = np.maximum(lo, alo), np.minimum(hi, ahi)
         if not np.all(hi > lo):
             raise HullError(f"empty visual hull: the given bounds {box[0].tolist()} - "

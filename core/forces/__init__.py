@@ -143,9 +143,11 @@ class View:
             return np.hypot(gx, gy)
         return self._cached("gradient", f)
 
-    def _contour(self):
-        """The silhouette force's contour lookup: distances and nearest contour pixels over the
-        contour's box grown by :data:`CONTOUR_MARGIN`, and the box's origin."""
+    @property
+    def contour_lookup(self):
+        """The silhouette force's contour lookup ``(dist, nearest, (x0, y0))``: distances and
+        nearest contour pixels over the contour's box grown by :data:`CONTOUR_MARGIN`, and the
+        box's origin (a 1 x 1 box of infinite distance when the mask has no contour)."""
         def f():
             from ..silhouettes import SilhouetteError, distance_to_contour
 
@@ -161,7 +163,7 @@ class View:
         """Nearest observed-contour pixel ``(x, y)`` (k, 2) float64 and the distance to it (k,)
         for integer pixels ``px``, ``py`` (k,) inside the image (clamped into the lookup's box,
         see :data:`CONTOUR_MARGIN`)."""
-        dist, near, (x0, y0) = self._contour()
+        dist, near, (x0, y0) = self.contour_lookup
         h, w = dist.shape
         iy = np.clip(np.asarray(py) - y0, 0, h - 1)
         ix = np.clip(np.asarray(px) - x0, 0, w - 1)
@@ -169,15 +171,14 @@ class View:
 
     def _contour_full(self, k):
         def f():
-            dist, near, (x0, y0) = self._contour()
-            H, W = self.mask.shape
-            if dist.shape == (1, 1) and not np.isfinite(dist[0, 0]):
-                return np.full((H, W), np.inf, np.float32), np.full((H, W, 2), np.nan, np.float32)
-            pad = ((y0, H - y0 - dist.shape[0]), (x0, W - x0 - dist.shape[1]))
-            nearest = np.pad(near, pad + ((0, 0),), mode="edge")
-            from ..silhouettes import _offset_distance
+            from ..silhouettes import full_size_lookup
 
-            return _offset_distance(nearest), nearest.astype(np.float32)
+            dist, near, origin = self.contour_lookup
+            if not np.isfinite(dist).any():      # no contour
+                H, W = self.mask.shape
+                return np.full((H, W), np.inf, np.float32), np.full((H, W, 2), np.nan, np.float32)
+            d, n = full_size_lookup(near, origin, self.mask.shape)
+            return d, n.astype(np.float32)
         return self._cached("contour_full", f)[k]
 
     @property

@@ -107,7 +107,7 @@ def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
     act = contour if visible is None else contour & np.asarray(visible, bool)
     F = np.zeros_like(V)
     # the views' contour distance transforms (cached on first use) built on the thread pool
-    map_threads(lambda v: v.contour_at(0, 0), [views[c] for c in np.flatnonzero(act.any(0))])
+    map_threads(lambda v: v.contour_lookup, [views[c] for c in np.flatnonzero(act.any(0))])
     for c, view in enumerate(views):
         idx = np.flatnonzero(act[:, c])
         if len(idx) == 0:
