@@ -190,6 +190,9 @@ class ForceModel:
     drift_dead_zone : float
         Mean edge lengths around a flow line's end within which F_d is zero
         (:func:`core.forces.drift.drift_force`).
+    drift_normal : bool
+        The dead zone takes only F_d's tangential part; its part along the vertex normal is
+        kept whole (:func:`core.forces.drift.drift_force` with ``normals``).
     scale_free_springs : bool
         Scale the natural lengths to the mesh's current size at every evaluation
         (:func:`core.forces.smoothness.scale_free_rest`; used for frame 0).
@@ -201,7 +204,7 @@ class ForceModel:
                  photometric: dict | None = None, visibility: dict | None = None,
                  contour_radius: float = 1.0, repulse_rings: int = 3,
                  scale_free_springs: bool = False, photometric_smoothing: int = 2,
-                 drift_dead_zone: float = 0.0):
+                 drift_dead_zone: float = 0.0, drift_normal: bool = False):
         self.F = np.asarray(F, np.int32)
         rest_V = np.asarray(rest_V, np.float64)
         self.n = len(rest_V)
@@ -221,6 +224,7 @@ class ForceModel:
         self.photometric_kw = dict(photometric or {})
         self.photometric_smoothing = int(photometric_smoothing)
         self.drift_dead_zone = float(drift_dead_zone) * self.edge_length
+        self.drift_normal = bool(drift_normal)
         self._ring_mean = None
         self.visibility_kw = dict(visibility or {})
         self.contour_radius = float(contour_radius)
@@ -314,6 +318,7 @@ class ForceModel:
             # only at each refresh raised the sample's worst-frame drift from 0.94 % to 1.02 %
             out["drift"], extra["drift_lines"] = drift_force(V, self.flow[0], self.flow[1], form=self.drift_form,
                                                              dead_zone=self.drift_dead_zone,
+                                                             normals=normals if self.drift_normal else None,
                                                              flow_lines=self._flow_lines)
             self._time("drift", t0)
         if w["inertia"]:

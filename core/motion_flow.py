@@ -51,6 +51,19 @@ Gaussian-regularised field) but needs ``N x M`` responsibilities, or a fast Gaus
 plus a low-rank kernel, to scale. The nearest-neighbour version here is exact in what it
 computes and has no dense matrix.
 
+**Support** (the project's addition; the paper registers every vertex). A vertex of the mesh
+at ``t`` that lies in a concavity of the visual hull of ``t`` (the inner side of a sleeve, the
+crotch, an armpit) is not on the hull, and the hull of ``t+1`` holds no point that corresponds
+to it: its nearest hull points are on the surface that bridges the concavity, and pulling it
+there is what makes the mesh lag (a sleeve's inner side dragged onto the hull) or web (the
+crotch). :func:`hull_support` marks the vertices inside the hull of ``t`` and farther than a
+tolerance from its surface (a vertex outside the hull contradicts a silhouette and keeps its
+matches, which pull it back); with ``support`` given, the forward matches of unsupported points and the backward
+matches that land on them get no weight, so their motion comes from their supported
+neighbours through the neighbourhood averaging (at coarse scales the rigid fits, at fine
+scales the mesh's edge graph). BENCHMARKS.md ("Motion flow", per capture) measures the flow's
+error against the ground truth's motion per body part with and without it.
+
 Limits (measured in ``tests/test_motion_flow.py``): tangential motion is only observable
 where the surface has shape features at the scale of the motion; on a featureless patch it
 comes from the coarser scales (rigid / smooth extrapolation), so expect end-point errors of
@@ -65,7 +78,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-__all__ = ["motion_flow", "point_spacing", "point_normals", "MotionFlowError"]
+__all__ = ["motion_flow", "hull_support", "point_spacing", "point_normals", "MotionFlowError"]
 
 
 class MotionFlowError(ValueError):
@@ -183,7 +196,7 @@ def point_normals(P, k: int = 12, tree: cKDTree | None = None) -> np.ndarray:
 _IU6 = np.triu_indices(6)
 
 
-def _matches(Xs, Xc, owner, Y, NY, tree_y, iy, tau_s):
+def _matches(Xs, Xc, owner, Y, NY, tree_y, iy, tau_s, support=None, support_s=None):
     """Bidirectional nearest-neighbour matches as point-to-plane constraints.
 
     Forward: every point of ``Xs`` (the current positions of the points that carry the
@@ -208,6 +221,9 @@ def _matches(Xs, Xc, owner, Y, NY, tree_y, iy, tau_s):
     rb = np.einsum("ij,ij->i", Ns, Ys - pb)
     g_f = np.exp(-df ** 2 * inv)
     g_b = (len(Xs) / len(Ys)) * np.exp(-db ** 2 * inv)
+    if support is not None:
+        g_f = g_f * support_s
+        g_b = g_b * support[ib]
     return (np.vstack([Xs, pb]), np.vstack([nf, Ns]), np.concatenate([rf, rb]),
             np.concatenate([g_f, g_b]), np.concatenate([np.arange(len(Xs)), owner[ib]]),
             float(df.mean()))
@@ -286,7 +302,7 @@ def _solve_rigid(A, Xc, damping):
 def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | None = None,
                 sigma_end: float = 1.5, rigid_sigma: float = 16.0, coarse_sigma: float = 4.0,
                 tau: float = 3.0, damping: float = 0.05, damping_fine: float = 0.3, smooth_k: int = 8,
-                spacing: float | None = None, seed: int = 0, callback=None):
+                spacing: float | None = None, seed: int = 0, callback=None, support=None):
     """Register the mesh vertices at ``t`` to the visual-hull vertices at ``t+1`` (Eq. 7).
 
     Burr's dynamic model (see the module docstring): bidirectional nearest-neighbour forces,
@@ -342,6 +358,10 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
         Seed of the coarse iterations' subsampling (results are deterministic for a seed).
     callback : callable, optional
         Called as ``callback(k, ends)`` after iteration ``k`` (diagnostics, tests).
+    support : (N,) float array, optional
+        Per-point weight in [0, 1] of the point's own matches (:func:`hull_support`): the
+        forward match of point ``i`` and every backward match landing on it are scaled by
+        ``support[i]``. Points with 0 move with their neighbours. Default: all 1.
 
     Returns
     -------
@@ -373,6 +393,12 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
     if int(iterations) < 1:
         raise MotionFlowError(f"iterations must be >= 1, got {iterations}")
     N, M = len(X), len(Y)
+    if support is not None:
+        support = np.asarray(support, np.float64)
+        if support.shape != (N,) or not np.all(np.isfinite(support)):
+            raise MotionFlowError(f"support must be a finite ({N},) array, got shape {support.shape}")
+        if not np.any(support > 0):
+            raise MotionFlowError("support is zero for every point: nothing to register")
     tree_x = cKDTree(X)
     h = point_spacing(X, tree_x) if spacing is None else float(spacing)
     if not h > 0:
@@ -421,17 +447,18 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
             nx, ix, iy, P, sstep, owner = N, None, None, P_full, sigma_step_full, np.arange(N)
         Xc = X + d
         Xs = Xc if ix is None else Xc[ix]
+        sup_s = None if support is None else (support if ix is None else support[ix])
         m = max(1, int(round((s_k / sstep) ** 2)))
         if s_k >= rigid_sigma * h:
             pos, nrm, r, g, own, res = _matches((Xs - c0) / L, (Xc - c0) / L, owner, Yn, NY,
-                                                tree_yn, iy, tau_s / L)
+                                                tree_yn, iy, tau_s / L, support, sup_s)
             J = np.hstack([nrm, np.cross(pos, nrm)])
             A = _accumulate(J, r, g, own, nx)
             inc = L * _solve_rigid(_diffuse(P, A, m), (Xs - c0) / L, damping)
             res *= L
             models.append("rigid")
         else:
-            pos, nrm, r, g, own, res = _matches(Xs, Xc, owner, Y, NY, tree_y, iy, tau_s)
+            pos, nrm, r, g, own, res = _matches(Xs, Xc, owner, Y, NY, tree_y, iy, tau_s, support, sup_s)
             A = _accumulate(nrm, r, g, own, nx)
             inc = _solve_translation(_diffuse(P, A, m), damping_fine)
             models.append("translation")
@@ -447,6 +474,49 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
     info = {"spacing": h, "sigma": sig.tolist(), "samples": samples, "model": models,
             "residual": residual, "seconds": time.perf_counter() - t0}
     return X.copy(), X + d, info
+
+
+def hull_support(X, hull_V, hull_F, tolerance: float, inside=None, min_fraction: float = 0.05):
+    """Which points of ``X`` lie on a visual hull (see "Support" in the module docstring).
+
+    Parameters
+    ----------
+    X : (N, 3) float array
+        The mesh vertices at ``t``.
+    hull_V, hull_F : (M, 3) float and (K, 3) int arrays
+        The visual hull of ``t`` (same world units).
+    tolerance : float
+        World units: a point within this distance of the hull's surface is on it. The hull's
+        own discretisation sets the scale (:mod:`core.tracker` uses a fraction of its voxel).
+    inside : (N,) bool array, optional
+        Which points lie inside the hull (inside every silhouette). Only those can be in a
+        concavity: a point outside the hull contradicts a silhouette, it is an error of the
+        mesh at ``t``, and its matches are what pull it back, so it keeps them.
+    min_fraction : float
+        When fewer than this fraction of the points are on the hull (a hull that does not fit
+        the mesh: another frame, a bad mask), None is returned and every point counts.
+
+    Returns
+    -------
+    support : (N,) float64 or None
+        0 for points inside the hull and farther than ``tolerance`` from its surface, 1 for
+        the others; pass to :func:`motion_flow`.
+    fraction : float
+        The fraction of points with support.
+    """
+    from .metrics import point_mesh_distance
+
+    X = _as_points(X, "X")
+    if not float(tolerance) > 0:
+        raise MotionFlowError(f"support tolerance must be > 0, got {tolerance}")
+    d = point_mesh_distance(X, np.asarray(hull_V, np.float64), np.asarray(hull_F, np.int32))
+    on = d < float(tolerance)
+    if inside is not None:
+        on |= ~np.asarray(inside, bool)
+    frac = float(on.mean())
+    if frac < float(min_fraction):
+        return None, frac
+    return on.astype(np.float64), frac
 
 
 def _blend(dist, idx, values, width):

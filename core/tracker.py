@@ -6,7 +6,10 @@ following frame ``t+1``:
 
 2. *Motion vectors.* The visual hull of ``t+1`` is carved (:mod:`core.visual_hull`) and the mesh
    vertices at ``t`` are registered onto its vertices (:func:`core.motion_flow.motion_flow`),
-   giving the flow lines of F_d. The inertia prediction ``2 q^t - q^{t-1}`` (Eq. 10) gives F_n.
+   giving the flow lines of F_d. Choice: vertices inside the hull of ``t`` and away from its
+   surface (its concavities: a sleeve's inner side, between the legs) are registered through
+   their neighbours only (:func:`flow_support`; the hull of ``t`` is the one carved for the
+   previous frame). The inertia prediction ``2 q^t - q^{t-1}`` (Eq. 10) gives F_n.
 3. *Classification by motion* (2.3.1). The flow lines are clustered
    (:func:`core.classify.classify_motion`); each rigid cluster's flow ends are replaced by one
    common rotation and translation (:func:`core.classify.rigidify`) and the springs inside it
@@ -53,13 +56,13 @@ from .initial_mesh import fit_template, initial_mesh
 from .mesh import edges as mesh_edges
 from .mesh import vertex_normals
 from .metrics import self_intersection_count, silhouette_iou
-from .motion_flow import motion_flow
+from .motion_flow import hull_support, motion_flow
 from .visibility import render_depths, visible_vertices
 from .threads import blas_threads, map_threads
 from .visual_hull import HullError, visual_hull_mesh
 
 __all__ = ["TrackerSettings", "FrameResult", "TrackError", "initial_state", "track_frame",
-           "track", "run"]
+           "track", "run", "flow_hull", "flow_support"]
 
 
 class TrackError(RuntimeError):
@@ -124,6 +127,16 @@ class TrackerSettings:
     # sample, 0.5, 1, 2 and 3 edge lengths left 1.76, 0.97, 0.84 and 0.84 % of the height of
     # mean drift at the last frame.
     drift_dead_zone: float = 2.0
+    # Motion-flow support (core.motion_flow, "Support"): vertices of the mesh at t farther than
+    # this many voxels of the flow hull from the visual hull of t lie in its concavities and
+    # have no match on the hull of t+1; their own matches are ignored and they move with their
+    # neighbours. 0: every vertex is registered (the paper's plain registration). Measured in
+    # BENCHMARKS.md (ablation row "flow support off").
+    flow_support: float = 0.15
+    # F_d's dead zone on its tangential part only (core.forces.drift): the registration is
+    # uncertain along the surface, not across it. Measured in BENCHMARKS.md (ablation row
+    # "isotropic drift dead zone").
+    drift_normal: bool = True
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -147,6 +160,7 @@ class FrameResult:
     V: np.ndarray
     diagnostics: dict
     faces: np.ndarray | None = None   # set on the first frame (the initial mesh) only
+    flow_hull: tuple | None = None    # the visual hull (V, F) carved for the motion flow
 
 
 @dataclass
@@ -157,6 +171,7 @@ class _State:
     V_prev: np.ndarray        # q^{t-1}
     frame: Frame | None       # observations at t (None after a resume until re-read)
     frame_number: int
+    hull: tuple | None = None  # the flow hull (V, F) of t when it was carved for the last frame
 
 
 def _frame_iou(V, F, frame: Frame, supersample: int) -> dict:
@@ -310,20 +325,17 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     e = float(np.linalg.norm(V_t[edges[:, 1]] - V_t[edges[:, 0]], axis=1).mean())
 
     # 2. motion vectors: F_d from the hull of t+1, F_n from Eq. (10)
-    flow = None
+    flow, hull, support_info = None, None, None
     if w.delta:
         ts = time.perf_counter()
-        masks, rig = _masks_rig(frame)
-        try:
-            Vh, _ = visual_hull_mesh(masks, rig, target_vertices=None,
-                                     resolution=settings.flow_hull_resolution,
-                                     tolerance=settings.hull_tolerance,
-                                     bounds=settings.hull_bounds, frame=frame.number)
-        except HullError as err:
-            raise TrackError(f"frame {frame.number}: visual hull failed: {err}", frame.number) from err
+        hull = flow_hull(frame, settings)
+        hull_t = state.hull
+        if settings.flow_support > 0 and hull_t is None and state.frame is not None:
+            hull_t = flow_hull(state.frame, settings)       # first tracked frame, or resumed
         stages["visual_hull"] = time.perf_counter() - ts
         ts = time.perf_counter()
-        starts, ends, _ = motion_flow(V_t, Vh, faces=F)
+        support, support_info = flow_support(V_t, hull_t, state.frame, settings)
+        starts, ends, _ = motion_flow(V_t, hull[0], faces=F, support=support)
         stages["motion_flow"] = time.perf_counter() - ts
         flow = (starts, ends)
 
@@ -356,7 +368,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
                        inertia_form=settings.inertia_form,
                        visibility={"scale": settings.visibility_scale},
                        photometric_smoothing=settings.photometric_smoothing,
-                       drift_dead_zone=settings.drift_dead_zone)
+                       drift_dead_zone=settings.drift_dead_zone,
+                       drift_normal=settings.drift_normal)
     callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
     res = deform(V_t, model, settings.integrator, force_hook=leader, callback=callback)
     stages.update({k: float(v) for k, v in res.timings.items()})
@@ -367,6 +380,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
             "converged": bool(res.converged),
             "force_means": res.force_means,
             "rigid_clusters": n_clusters,
+            "flow_supported": support_info,
             "textured_vertices": int(leader.counts[-1]) if leader is not None and leader.counts else 0,
             "repulsion_pairs": int(res.extras.get("repulsion_pairs", 0) or 0),
             "contact_guard": res.contacts,
@@ -378,7 +392,73 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     stages["diagnostics"] = time.perf_counter() - ts
     diag["stage_seconds"] = stages
     diag["seconds"] = time.perf_counter() - t0
-    return FrameResult(int(frame.number), res.V, diag)
+    return FrameResult(int(frame.number), res.V, diag, flow_hull=hull)
+
+
+def flow_support(V_t, hull_t, frame_t: Frame | None, settings: TrackerSettings):
+    """The motion flow's support (:func:`core.motion_flow.hull_support`) for the mesh of ``t``.
+
+    Parameters
+    ----------
+    V_t : (n, 3) float64
+        The mesh at ``t``.
+    hull_t : (V, F) pair or None
+        The flow hull of ``t`` (:func:`flow_hull`).
+    frame_t : Frame or None
+        The observations at ``t`` (for which vertices are inside every silhouette).
+    settings : TrackerSettings
+        ``flow_support`` (voxels of the flow hull; 0 turns it off) and ``flow_hull_resolution``.
+
+    Returns
+    -------
+    support : (n,) float64 or None
+        None: every vertex is registered.
+    info : float, str or None
+        The supported fraction, or why the support is off (None when it is turned off).
+    """
+    if not settings.flow_support > 0:
+        return None, None
+    if hull_t is None or frame_t is None:
+        return None, "off: the frame of t is not available"
+    voxel = float(np.ptp(hull_t[0], axis=0).max()) / settings.flow_hull_resolution
+    support, frac = hull_support(V_t, hull_t[0], hull_t[1], settings.flow_support * voxel,
+                                 inside=_inside_silhouettes(V_t, frame_t))
+    return support, (round(frac, 4) if support is not None else f"off: only {frac:.1%} supported")
+
+
+def _inside_silhouettes(V, frame: Frame | None):
+    """(n,) bool: inside the silhouette in every view of ``frame`` that sees the point (a point
+    projecting outside an image is not constrained by it); None without a frame."""
+    if frame is None:
+        return None
+    inside = np.ones(len(V), bool)
+    for view in frame.views:
+        cam = view.camera
+        uv = cam.project(V)
+        u, v = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+        ok = (cam.depth(V) > 0) & (u >= 0) & (v >= 0) & (u < cam.width) & (v < cam.height)
+        m = np.ones(len(V), bool)
+        m[ok] = view.mask[v[ok].astype(np.intp), u[ok].astype(np.intp)] > 0
+        inside &= m
+    return inside
+
+
+def flow_hull(frame: Frame, settings: TrackerSettings):
+    """The coarse visual hull (V, F) of a frame for the motion flow (``flow_hull_resolution``
+    voxels along its longest side, clipped to ``hull_bounds``).
+
+    Raises
+    ------
+    TrackError
+        When the hull cannot be carved (named by frame)."""
+    masks, rig = _masks_rig(frame)
+    try:
+        return visual_hull_mesh(masks, rig, target_vertices=None,
+                                resolution=settings.flow_hull_resolution,
+                                tolerance=settings.hull_tolerance,
+                                bounds=settings.hull_bounds, frame=frame.number)
+    except HullError as err:
+        raise TrackError(f"frame {frame.number}: visual hull failed: {err}", frame.number) from err
 
 
 def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings | None = None,
@@ -451,7 +531,7 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
             raise TrackError(f"frame {f}: {e}", f) from e
         if cancel is not None and cancel.is_set():
             return
-        state = _State(F, state.rest, res.V, state.V, frame, f)
+        state = _State(F, state.rest, res.V, state.V, frame, f, res.flow_hull)
         yield res
 
 

@@ -275,6 +275,30 @@ def test_drift_dead_zone_silences_the_flow_near_its_end():
         np.testing.assert_allclose(g[i], g0[i] * (1 - 0.5 / dist), atol=1e-12)
 
 
+def test_drift_dead_zone_with_normals_spares_the_pull_across_the_surface():
+    """With normals, the dead zone takes only the tangential part: a vertex the flow sends
+    across the surface by less than the dead zone still feels the whole pull."""
+    from elastic_mesh_capture.core.forces.drift import drift_force
+
+    s = np.zeros((3, 3))
+    e = np.array([[0, 0, 0.3], [0.3, 0, 0], [0.3, 0, 0.3]])  # along n, along the surface, both
+    V = np.zeros((3, 3))
+    n = np.tile([0.0, 0.0, 1.0], (3, 1))
+    lines = np.arange(3)
+    g0, _ = drift_force(V, s, e, lines=lines)
+    g_iso, _ = drift_force(V, s, e, lines=lines, dead_zone=0.5)
+    g, _ = drift_force(V, s, e, lines=lines, dead_zone=0.5, normals=n)
+    np.testing.assert_allclose(g_iso, 0.0)                     # all within the dead zone
+    np.testing.assert_allclose(g[0], g0[0])                     # normal: untouched
+    np.testing.assert_allclose(g[1], 0.0)                       # tangential: silenced
+    np.testing.assert_allclose(g[2], [0.0, 0.0, g0[2, 2]])      # only its normal part is left
+    # beyond the dead zone the tangential part loses the dead zone's share, as without normals
+    far = np.array([[2.0, 0, 0.3]])
+    g1, _ = drift_force(np.zeros((1, 3)), np.zeros((1, 3)), far, lines=[0], dead_zone=0.5,
+                        normals=n[:1])
+    np.testing.assert_allclose(g1[0], [2 * 2.0 * (1 - 0.5 / 2.0), 0.0, 2 * 0.3], atol=1e-12)
+
+
 def test_normalizer_fresh_forces_are_rescaled_every_call():
     """A force listed in ``fresh`` is divided by its own current scale at every call; the
     others keep the running maximum."""

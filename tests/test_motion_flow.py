@@ -6,8 +6,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from elastic_mesh_capture.core.mesh import icosphere
-from elastic_mesh_capture.core.motion_flow import (MotionFlowError, motion_flow, point_normals,
-                                                    point_spacing)
+from elastic_mesh_capture.core.motion_flow import (MotionFlowError, hull_support, motion_flow,
+                                                    point_normals, point_spacing)
 
 
 def _surface(n, rng):
@@ -115,6 +115,60 @@ def test_bad_input_is_named():
     V, F = icosphere(1)
     with pytest.raises(MotionFlowError, match="face indices"):
         motion_flow(V, V, F + 100)
+
+
+def _dented(V, F):
+    """An ellipsoid mesh with a dent on its +x side (a concavity the hull bridges) and the
+    ellipsoid without it (the hull)."""
+    r = np.linalg.norm(V, axis=1, keepdims=True)
+    U = V / r
+    hull = U * [0.6, 0.4, 1.0]
+    dent = np.clip((U[:, 0] - 0.8) / 0.2, 0, 1) ** 2           # 0 outside the cap around +x
+    return hull * (1 - 0.25 * dent)[:, None], dent > 0.05, hull
+
+
+def test_support_lets_concave_points_move_with_their_neighbours():
+    """Registered to a translated hull that bridges their dent, unsupported points move with
+    the translation; with plain registration they are dragged onto the bridge."""
+    V, F = icosphere(4)
+    X, in_dent, hull = _dented(V, F)
+    t = np.array([0.0, 0.03, 0.02])
+    Y = hull + t                                                 # the hull of t+1: no dent
+    sup, frac = hull_support(X, hull, F, tolerance=0.2 * point_spacing(X),
+                             inside=np.ones(len(X), bool))
+    off = sup == 0
+    deep = np.linalg.norm(X - hull, axis=1) > 0.5 * np.linalg.norm(X - hull, axis=1).max()
+    assert np.all(in_dent[off]) and np.all(off[deep])           # the dent, and all its floor
+    assert 0.8 < frac < 1.0
+    _, e_plain, _ = motion_flow(X, Y, F)
+    _, e_sup, _ = motion_flow(X, Y, F, support=sup)
+    err_plain = np.linalg.norm(e_plain[off] - (X[off] + t), axis=1).mean()
+    err_sup = np.linalg.norm(e_sup[off] - (X[off] + t), axis=1).mean()
+    assert err_sup < 0.5 * err_plain, (err_sup, err_plain)
+    assert err_sup < 0.5 * np.linalg.norm(t)
+    # the supported points are registered as well as before
+    on = ~off
+    assert np.linalg.norm(e_sup[on] - (X[on] + t), axis=1).mean() < 0.3 * np.linalg.norm(t)
+
+
+def test_hull_support_keeps_points_outside_the_hull():
+    """A point outside the hull contradicts a silhouette: it keeps its matches however far it
+    is; a point deep inside loses them; too few supported points turn the support off."""
+    V, F = icosphere(3)
+    X = np.vstack([V * 1.0, V[:5] * 0.5, V[:5] * 1.5])           # on, inside, outside
+    inside = np.r_[np.ones(len(V) + 5, bool), np.zeros(5, bool)]
+    sup, frac = hull_support(X, V, F, tolerance=0.01, inside=inside)
+    assert np.all(sup[:len(V)] == 1) and np.all(sup[len(V):len(V) + 5] == 0)
+    assert np.all(sup[len(V) + 5:] == 1)
+    assert frac == pytest.approx((len(V) + 5) / len(X))
+    none, frac = hull_support(V * 0.5, V, F, tolerance=0.01)
+    assert none is None and frac == 0.0
+    with pytest.raises(MotionFlowError, match="tolerance must be > 0"):
+        hull_support(X, V, F, tolerance=0.0)
+    with pytest.raises(MotionFlowError, match="support must be a finite"):
+        motion_flow(V, V, F, support=np.ones(3))
+    with pytest.raises(MotionFlowError, match="zero for every point"):
+        motion_flow(V, V, F, support=np.zeros(len(V)))
 
 
 def test_scales_to_35k_points():

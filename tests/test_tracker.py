@@ -46,6 +46,11 @@ def test_track_follows_the_sphere_with_constant_topology(capture):
     for key in ("iterations", "force_means", "rigid_clusters", "textured_vertices",
                 "repulsion_pairs", "stage_seconds", "seconds"):
         assert key in results[1].diagnostics
+    # the motion flow registered the vertices on the hull of t (the support is on); with six
+    # views the sphere's hull is a polyhedron around it, so much of the sphere is inside it
+    for r in results[1:]:
+        assert isinstance(r.diagnostics["flow_supported"], float), r.diagnostics["flow_supported"]
+        assert 0.05 <= r.diagnostics["flow_supported"] < 1.0
 
 
 def test_run_writes_track_diagnostics_and_resumes(capture, tmp_path):

@@ -409,6 +409,8 @@ def bench_capture(data: CaptureData, settings, args, log=print) -> tuple[dict, d
            "diagnostics": [_strip(d) for d in run["diagnostics"]]}
     if "left_leg" in data.part_names and "right_leg" in data.part_names:
         out["legs"] = legs_section(data, frames, Vs, F, binding, hulls)
+    log(f"[{data.name}] motion-flow accuracy")
+    out["flow"] = flow_accuracy(data, done, Vs, F, binding, settings)
     out["seconds"] = time.perf_counter() - t_start
     return out, {"V": Vs, "F": F, "frames": done, "binding": binding, "seconds": run["seconds"],
                  "diagnostics": run["diagnostics"]}
@@ -442,6 +444,50 @@ def legs_section(data: CaptureData, frames, Vs, F, binding, hulls) -> dict:
     return {"z_cut": z_cut, "frames": rows}
 
 
+def flow_accuracy(data: CaptureData, frames, Vs, F, binding, settings, pairs: int = 4) -> dict:
+    """The motion flow's error against the ground truth's motion, per part, with and without
+    the support (core.motion_flow, "Support"), on ``pairs`` frame pairs spread over the track.
+
+    The flow starts from the tracked mesh of ``t``; its displacement ``e - q^t`` is compared
+    with the ground-truth displacement of the surface points the vertices were tied to at the
+    first frame (the binding), so the mesh's own drift does not count."""
+    import dataclasses
+
+    from elastic_mesh_capture.core import tracker as T
+    from elastic_mesh_capture.core.motion_flow import motion_flow
+
+    def tied(f):
+        tri = data.gt(f)[data.F_gt[binding.face]]
+        return np.einsum("ij,ijk->ik", binding.bary, tri)
+
+    st = settings if settings.flow_support > 0 else dataclasses.replace(
+        settings, flow_support=T.TrackerSettings().flow_support)
+    labels = vertex_parts(binding, data)
+    idx = sorted(set(np.linspace(0, len(Vs) - 2, pairs).round().astype(int))) if len(Vs) > 1 else []
+    acc = {nm: {"motion": [], "plain": [], "support": [], "supported": []} for nm in data.part_names}
+    for i in idx:
+        f0, f1 = frames[i], frames[i + 1]
+        fr0, fr1 = data.frame(f0), data.frame(f1)
+        X = Vs[i]
+        g = tied(f1) - tied(f0)
+        hull0, hull1 = T.flow_hull(fr0, st), T.flow_hull(fr1, st)
+        sup, _ = T.flow_support(X, hull0, fr0, st)
+        ends = {"plain": motion_flow(X, hull1[0], faces=F)[1]}
+        ends["support"] = ends["plain"] if sup is None else motion_flow(X, hull1[0], faces=F, support=sup)[1]
+        for p, nm in enumerate(data.part_names):
+            sel = labels == p
+            if not sel.any():
+                continue
+            acc[nm]["motion"].append(float(np.linalg.norm(g[sel], axis=1).mean()))
+            for k, e in ends.items():
+                acc[nm][k].append(float(np.linalg.norm((e - X)[sel] - g[sel], axis=1).mean()))
+            acc[nm]["supported"].append(float(sup[sel].mean()) if sup is not None else 1.0)
+    rows = {nm: {k: float(np.mean(v)) / (1.0 if k == "supported" else data.height) for k, v in d.items()}
+            for nm, d in acc.items() if d["motion"]}
+    return {"pairs": [[int(frames[i]), int(frames[i + 1])] for i in idx], "parts": rows,
+            "tolerance_voxels": st.flow_support}
+
+
 def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print) -> dict:
     """Each force set to 0, and Eq. (14) off, against the full model, on the first frames."""
     import dataclasses
@@ -459,6 +505,8 @@ def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print
     # the choices the paper leaves open (docs/method.md), each undone in turn
     variants["drift dead zone 0"] = dataclasses.replace(settings, drift_dead_zone=0.0)
     variants["drift dead zone 1"] = dataclasses.replace(settings, drift_dead_zone=1.0)
+    variants["flow support off"] = dataclasses.replace(settings, flow_support=0.0)
+    variants["isotropic drift dead zone"] = dataclasses.replace(settings, drift_normal=False)
     variants["no F_e smoothing"] = dataclasses.replace(settings, photometric_smoothing=0)
     variants["no contact guard"] = dataclasses.replace(
         settings, integrator=dataclasses.replace(settings.integrator, collision_every=0))
@@ -761,6 +809,22 @@ def legs_table(legs: dict, height: float) -> list[str]:
     return L
 
 
+def flow_table(flow: dict) -> list[str]:
+    pairs = ", ".join(f"{a}->{b}" for a, b in flow["pairs"])
+    L = [f"The motion flow of F_d from the tracked mesh of t to the flow hull of t+1, against the "
+         f"ground truth's motion of the points the vertices were tied to at the first frame "
+         f"(frame pairs {pairs}; mean over vertices and pairs, / height): registering every vertex "
+         f"(the paper) and with the support (vertices inside the hull of t and more than "
+         f"{flow['tolerance_voxels']} voxels from its surface move with their neighbours; "
+         "core.motion_flow). *Not moving* is the error of a flow of zero.", "",
+         "| part | GT motion (= not moving) | flow error, every vertex | flow error, with support | vertices with support |",
+         "|---|---|---|---|---|"]
+    for nm, r in flow["parts"].items():
+        L.append(f"| {nm} | {_pct(r['motion'])} | {_pct(r['plain'])} | {_pct(r['support'])} | "
+                 f"{r['supported'] * 100:.0f} % |")
+    return L
+
+
 def ablation_table(ab: dict) -> list[str]:
     L = ["| variant | drift mean | drift max | IoU min | silhouette error (1 - IoU) | texture error (MSE, 256 levels) | self-int. | frames done | s / frame |",
          "|---|---|---|---|---|---|---|---|---|"]
@@ -845,6 +909,8 @@ def build_report(results: dict) -> str:
               f"![iou]({'docs/benchmarks/' + name + '_iou.png'})", ""]
         if "legs" in cap:
             L += ["### Legs that cross and touch", ""] + legs_table(cap["legs"], cap["height"]) + [""]
+        if cap.get("flow"):
+            L += ["### Motion flow", ""] + flow_table(cap["flow"]) + [""]
     ab = results.get("ablations")
     if ab:
         L += [f"## Ablations (capture `{ab['capture']}`, frames {ab['frames'][0]}-{ab['frames'][-1]})", "",

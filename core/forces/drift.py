@@ -141,7 +141,7 @@ def nearest_lines(q, starts, ends, spacing: float | None = None, k: int = 8) -> 
 
 def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None,
                 lines: np.ndarray | None = None, flow_lines: "FlowLines | None" = None,
-                dead_zone: float = 0.0):
+                dead_zone: float = 0.0, normals=None):
     """Eq. (9): ``F_d(v) = grad E_d(q_v)`` on the nearest flow line.
 
     Parameters
@@ -165,6 +165,13 @@ def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None
         flow guides the large motions while the photometric force places the vertex within the
         flow's uncertainty; the force is ``g * max(0, 1 - dead_zone / |g / 2|)`` (continuous).
         0 is the plain potential.
+    normals : (n, 3) float64, optional
+        Unit vertex normals. When given, the dead zone applies to the force's tangential part
+        only and the normal part is kept whole: the registration's ends lie on the target
+        surface to a fraction of its spacing (what is uncertain is where along it), so the
+        pull across the surface is trusted at every distance. (Keeping only the inward part
+        whole, the hull being an upper bound of the shape, tracked worse on both the small
+        kimono and crossing captures: 1.77 and 4.33 % worst drift.)
 
     Returns
     -------
@@ -180,10 +187,17 @@ def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None
     lines = np.asarray(lines, np.int64)
     _, g = line_potential(V, s[lines], e[lines], form)
     if dead_zone > 0:
+        gn = None
+        if normals is not None:
+            nrm = np.asarray(normals, np.float64)
+            gn = np.einsum("ij,ij->i", g, nrm)[:, None] * nrm
+            g = g - gn
         d = 0.5 * np.linalg.norm(g, axis=1)
         with np.errstate(divide="ignore", invalid="ignore"):
             f = np.where(d > dead_zone, 1.0 - dead_zone / d, 0.0)
         g = g * f[:, None]
+        if gn is not None:
+            g = g + gn
     return g, lines
 
 
