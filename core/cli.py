@@ -50,6 +50,7 @@ shared with the Blender command's ``track`` verb (``addon/cli.py``), so both beh
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import signal
@@ -63,7 +64,7 @@ import numpy as np
 
 __all__ = ["EXIT_OK", "EXIT_BAD_INPUT", "EXIT_USAGE", "EXIT_FAILED", "EXIT_INTERRUPTED",
            "EXIT_TERMINATED", "InputError", "TrackingFailed", "Interrupted", "ProgressBar",
-           "parse_weights", "add_input_arguments", "add_tracking_arguments",
+           "parse_weights", "parse_setting", "add_input_arguments", "add_tracking_arguments",
            "settings_from_args", "capture_from_namespace", "resolve_frames", "check_frames",
            "read_template", "track_capture", "guarded", "build_parser", "main"]
 
@@ -225,6 +226,59 @@ def parse_weights(text: str) -> dict:
     return out
 
 
+def _setting_fields():
+    """``{dotted name: (owner path, field)}`` of every scalar field of TrackerSettings and its
+    two IntegratorSettings."""
+    from .tracker import TrackerSettings
+
+    s = TrackerSettings()
+    out = {}
+    for f in fields(s):
+        v = getattr(s, f.name)
+        if dataclasses.is_dataclass(v):
+            if f.name == "weights":
+                continue                                  # --weights has them
+            for g in fields(v):
+                out[f"{f.name}.{g.name}"] = (f.name, g.name, type(getattr(v, g.name)))
+        elif isinstance(v, (bool, int, float, str)):
+            out[f.name] = (None, f.name, type(v))
+    return out
+
+
+def parse_setting(text: str) -> tuple:
+    """``"flow_support=0"`` or ``"integrator.fresh_scale="`` to ``(name, value)``, the value of
+    the field's type (booleans: true/false, on/off, yes/no, 1/0).
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        On a missing ``=``, an unknown name (the message lists the known ones) or a value
+        that is not of the field's type.
+    """
+    if "=" not in str(text):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=VALUE")
+    k, v = (x.strip() for x in str(text).split("=", 1))
+    known = _setting_fields()
+    if k not in known:
+        raise argparse.ArgumentTypeError(f"unknown tracker setting {k!r} (settings: {', '.join(sorted(known))})")
+    kind = known[k][2]
+    try:
+        if kind is bool:
+            low = v.lower()
+            if low not in ("true", "false", "on", "off", "yes", "no", "1", "0"):
+                raise ValueError(v)
+            val = low in ("true", "on", "yes", "1")
+        elif kind is str:
+            val = v
+        else:
+            val = kind(v)
+            if not math.isfinite(val):
+                raise ValueError(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"setting {k}={v!r} is not a valid {kind.__name__}") from None
+    return k, val
+
+
 def _positive_int(text):
     try:
         n = int(text)
@@ -272,6 +326,10 @@ def add_tracking_arguments(p: argparse.ArgumentParser, default_vertices: int | N
     g.add_argument("--weights", type=parse_weights, default={}, metavar="alpha=..,beta=..",
                    help="force weights (alpha photometric, beta silhouette, gamma smoothness, "
                         "delta drift, epsilon inertia, zeta repulsive); 0 turns a force off")
+    g.add_argument("--set", type=parse_setting, action="append", default=[], metavar="NAME=VALUE",
+                   help="any other tracker setting (core.tracker.TrackerSettings; integrator.NAME "
+                        "and initial_integrator.NAME for the deformation's), e.g. --set "
+                        "flow_support=0 --set integrator.fresh_scale= ; repeatable, applied last")
     g.add_argument("--no-resume", action="store_true",
                    help="start over, discarding a checkpoint of an earlier run")
     g.add_argument("--restart-if-changed", action="store_true",
@@ -308,6 +366,13 @@ def settings_from_args(args):
         s.hull_bounds = [lo, hi]
     if getattr(args, "weights", None):
         s.weights = dataclasses.replace(s.weights, **args.weights)
+    known = _setting_fields()
+    for name, value in getattr(args, "set", None) or []:
+        owner, field_name, _ = known[name]
+        if owner is None:
+            setattr(s, field_name, value)
+        else:
+            setattr(s, owner, dataclasses.replace(getattr(s, owner), **{field_name: value}))
     return s
 
 

@@ -8,6 +8,7 @@ The capture: 6 cameras at 96x72 on two rings around a textured sphere (radius 0.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import signal
@@ -304,6 +305,26 @@ def test_parse_weights_and_settings():
                       "1", "1", "2"])
     with pytest.raises(core_cli.InputError, match="--bounds"):
         core_cli.settings_from_args(a)
+
+
+def test_set_reaches_any_tracker_setting():
+    p = core_cli.build_parser()
+    a = p.parse_args(["track", "--capture", "c", "--out", "t.npz", "--set", "flow_support=0",
+                      "--set", "drift_normal=off", "--set", "integrator.fresh_scale=",
+                      "--set", "initial_integrator.energy_patience=6", "--max-iterations", "9",
+                      "--set", "integrator.max_iterations=12"])
+    s = core_cli.settings_from_args(a)
+    assert s.flow_support == 0.0 and s.drift_normal is False
+    assert s.integrator.fresh_scale == "" and s.initial_integrator.energy_patience == 6
+    assert s.integrator.max_iterations == 12                      # --set is applied last
+    assert s.integrator.tol == 0.03                               # the rest keeps its defaults
+    for bad, msg in (("flow_suport=0", "unknown tracker setting 'flow_suport'"),
+                     ("drift_normal=maybe", "not a valid bool"),
+                     ("integrator.max_iterations=1.5", "not a valid int"),
+                     ("flow_support", "expected NAME=VALUE"),
+                     ("weights.alpha=0", "unknown tracker setting")):
+        with pytest.raises(argparse.ArgumentTypeError, match=msg):
+            core_cli.parse_setting(bad)
 
 
 def test_progress_bar_text():
