@@ -155,6 +155,18 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
         description="Voxels along the longest side of the per-frame visual hulls the motion "
                     "flow (F_d) registers onto",
         default=64, min=16, soft_max=256)
+    flow_support: FloatProperty(
+        name="Flow Support",
+        description="Vertices inside the visual hull and farther than this many of its voxels "
+                    "from its surface (inner sleeves, between the legs) move with their "
+                    "neighbours in the motion flow instead of being pulled onto the hull; 0 "
+                    "registers every vertex (the paper's plain registration)",
+        default=0.15, min=0.0, soft_max=2.0, precision=2)
+    drift_normal: BoolProperty(
+        name="Drift Across Surface",
+        description="F_d's dead zone takes only its pull along the surface; the pull across "
+                    "it (towards the hull) acts at every distance",
+        default=True)
     texture_propagation: BoolProperty(
         name="Texture Leadership",
         description="Vertices with significant texture (Eq. 13) lead their surroundings "
@@ -335,6 +347,7 @@ def tracker_settings(settings, root=None):
                                                max_iterations=int(i.iterations)),
         vertices=int(i.vertices), hull_resolution=int(i.hull_resolution),
         hull_tolerance=int(i.hull_tolerance), flow_hull_resolution=int(t.flow_hull_resolution),
+        flow_support=_f(t.flow_support), drift_normal=bool(t.drift_normal),
         hull_bounds=volume_bounds(i.volume, root) if i.volume is not None else None,
         visibility_scale=_f(t.visibility_scale), classify_motion=bool(t.classify_motion),
         stiffen=_f(t.stiffen), texture_propagation=bool(t.texture_propagation),
