@@ -66,14 +66,21 @@ camera sees), but where two sheets meet in view of the cameras (legs that touch,
 against the body) neither applies: our C_v counts a vertex as seen when it is within the depth
 tolerance of the front surface, so the vertices of a contact are not in V_empty. Every
 ``collision_every`` (10) iterations and after the last one, the mesh is tested for intersecting
-face pairs (:func:`core.mesh.intersecting_pairs`, faces sharing a vertex excluded); the
-vertices of intersecting faces and their ``collision_rings`` (1) ring go back to where they
-were at the last intersection-free test, with zero velocity, until no pair is left (after
-``collision_passes`` (8) rounds every vertex goes back). Since each test starts from an
+face pairs (:func:`core.mesh.intersecting_pairs`, faces sharing a vertex excluded). The
+vertices of intersecting faces (and their ``collision_rings``-ring, default 0) back off
+towards where they were at the last intersection-free test, with zero velocity, and the test
+is repeated until no pair is left: in the first four rounds each halves what is left of their
+motion since then (``collision_backoff`` 0.5); what four halvings did not clear goes all the
+way back, with a 1-ring (the rule of ``collision_backoff=0``, used from the first round
+then); after ``collision_passes`` (8) rounds every vertex goes back. Since each test starts from an
 intersection-free state (the initial mesh of a frame), the result of every frame is
 intersection-free by induction. Like the fold guard it only withholds motion: colliding parts
-stop at the contact. The test costs about as much as a few force evaluations at 35,000
-vertices (BENCHMARKS.md, stage ``contact_guard``), hence not at every iteration.
+stop at the contact. Backing off by halves instead of all the way (``collision_backoff=0``)
+and holding only the faces' own vertices instead of their 1-ring keeps the parts that touch
+close to the contact rather than frozen where they were ten iterations before: on the
+kimono capture the sleeves meet the body from the third frame on, and the old rule froze
+them there (BENCHMARKS.md, ablation row "contact guard: full revert, 1 ring"). The test costs about as much as a few force evaluations at 35,000 vertices
+(BENCHMARKS.md, stage ``contact_guard``), hence not at every iteration.
 ``collision_every = 0`` turns it off; when the starting mesh itself
 intersects (a user template), the guard is off for that deformation and says so in the result.
 
@@ -133,8 +140,9 @@ class IntegratorSettings:
     fold_angle: float = 90.0
     fold_passes: int = 4
     collision_every: int = 10
-    collision_rings: int = 1
+    collision_rings: int = 0
     collision_passes: int = 8
+    collision_backoff: float = 0.5
     energy_patience: int = 0
     energy_tol: float = 0.005
     fresh_scale: str = ""                # forces normalised afresh (core.forces; tracking: F_s)
@@ -401,6 +409,9 @@ class _ContactGuard:
         t0 = time.perf_counter()
         self.stats["checks"] += 1
         held = np.zeros(len(V), bool)
+        V_in = V
+        frac = np.ones(len(V))                 # how much of its motion since `clean` a vertex keeps
+        back = float(self.s.collision_backoff)
         for k in range(max(1, int(self.s.collision_passes)) + 1):
             P = self._pairs(V, self.F)
             if len(P) == 0:
@@ -409,14 +420,19 @@ class _ContactGuard:
                 self.stats["intersecting_pairs_found"] += int(len(P))
             if k == self.s.collision_passes:          # last resort: the whole step back
                 held[:] = True
+                frac[:] = 0.0
                 self.stats["full_reverts"] += 1
             else:
                 grow = np.zeros(len(V), bool)
                 grow[np.unique(self.F[P].ravel())] = True
-                for _ in range(int(self.s.collision_rings)):
+                for _ in range(int(self.s.collision_rings) if k < 4 else max(1, int(self.s.collision_rings))):
                     grow |= (self._A @ grow.astype(np.int8)) > 0
                 held |= grow
-            V = np.where(held[:, None], self.clean, V)
+                # rounds 0-3 halve the motion left; from round 4 (what four halvings did not
+                # clear) the old rule: all the way back, with a 1-ring
+                frac[grow] = frac[grow] * back if k < 4 else 0.0
+                frac[frac <= back ** 4] = 0.0
+            V = np.where((frac == 1.0)[:, None], V_in, self.clean + frac[:, None] * (V_in - self.clean))
             u = np.where(held[:, None], 0.0, u)
         self.stats["vertices_held"] += int(held.sum())
         self.stats["final_intersecting_pairs"] = 0      # what the last pass left (or all reverted)

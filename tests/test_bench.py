@@ -37,7 +37,9 @@ def _results():
            "legs": {"z_cut": 0.7, "frames": [
                {"frame": 0, "gt_gap": 0.1, "hull_components": 2, "track_components": 2, "track_gap": 0.09},
                {"frame": 1, "gt_gap": 0.001, "hull_components": 1, "track_components": 2, "track_gap": 0.004},
-               {"frame": 2, "gt_gap": 0.001, "hull_components": 1, "track_components": 1, "track_gap": 0.0}]}}
+               {"frame": 2, "gt_gap": 0.001, "hull_components": 1, "track_components": 1, "track_gap": 0.0}]},
+           "flow": {"pairs": [[0, 1], [1, 2]], "tolerance_voxels": 0.15, "parts": {
+               "sleeve": {"motion": 0.0128, "plain": 0.0367, "support": 0.0115, "supported": 0.38}}}}
     variants = {"full model": {"texture_error": 9.82, "silhouette_error": 0.02, "iou_min": 0.96,
                                "drift_mean_mean": 0.003, "drift_max_worst": 0.01,
                                "self_intersections_max": 0, "frames_done": 5, "error": None,
@@ -91,6 +93,9 @@ def test_report_holds_the_given_numbers():
     assert "0.02 (full) vs 0.01 (beta = 0) -> **does not reproduce**" in md
     assert "9.82 (full) vs 10.2 (Eq. (14) off) -> **reproduces**" in md
     assert "Skipped: the scale capture is not rendered" in md
+    # the motion-flow table
+    assert "frame pairs 0->1, 1->2" in md and "0.15 voxels" in md
+    assert "| sleeve | 1.28 % | 3.67 % | 1.15 % | 38 % |" in md
 
 
 def test_report_survives_json_round_trip(tmp_path):

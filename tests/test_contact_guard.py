@@ -56,3 +56,18 @@ def test_guard_is_off_and_says_why_when_the_start_intersects():
     model = PushTogether(V, F, half)
     res = deform(V, model, IntegratorSettings(max_iterations=3, tol=0.0, fold_angle=180.0))
     assert "starting mesh has" in res.contacts["off"] and res.contacts["checks"] == 0
+
+
+def test_backing_off_by_halves_ends_closer_to_the_contact_than_a_full_revert():
+    """collision_backoff=0.5 halves the colliding vertices' motion until the contact is clear;
+    0 sends them all the way back to the last clean test. Both stay intersection-free."""
+    V, F, half = two_spheres()
+    model = PushTogether(V, F, half)
+    base = dict(max_iterations=15, tol=0.0, fold_angle=180.0, divergence_travel=10.0,
+                collision_every=5, collision_rings=0)
+    gaps = {}
+    for back in (0.0, 0.5):
+        res = deform(V, model, IntegratorSettings(**base, collision_backoff=back))
+        assert self_intersections(res.V, F) == 0, back
+        gaps[back] = res.V[half:, 0].min() - res.V[:half, 0].max()
+    assert 0 <= gaps[0.5] < gaps[0.0], gaps

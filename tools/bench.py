@@ -510,6 +510,9 @@ def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print
     variants["no F_e smoothing"] = dataclasses.replace(settings, photometric_smoothing=0)
     variants["no contact guard"] = dataclasses.replace(
         settings, integrator=dataclasses.replace(settings.integrator, collision_every=0))
+    variants["contact guard: full revert, 1 ring"] = dataclasses.replace(
+        settings, integrator=dataclasses.replace(settings.integrator, collision_backoff=0.0,
+                                                 collision_rings=1))
     variants["F_s running scale"] = dataclasses.replace(
         settings, integrator=dataclasses.replace(settings.integrator, fresh_scale=""))
     variants["80 iterations"] = dataclasses.replace(
