@@ -412,8 +412,9 @@ class _ContactGuard:
         V_in = V
         frac = np.ones(len(V))                 # how much of its motion since `clean` a vertex keeps
         back = float(self.s.collision_backoff)
+        moved = None             # faces moved by the last round: only their pairs can change
         for k in range(max(1, int(self.s.collision_passes)) + 1):
-            P = self._pairs(V, self.F)
+            P = self._pairs(V, self.F, active=moved)
             if len(P) == 0:
                 break
             if k == 0:
@@ -432,7 +433,9 @@ class _ContactGuard:
                 # clear) the old rule: all the way back, with a 1-ring
                 frac[grow] = frac[grow] * back if k < 4 else 0.0
                 frac[frac <= back ** 4] = 0.0
-            V = np.where((frac == 1.0)[:, None], V_in, self.clean + frac[:, None] * (V_in - self.clean))
+            V_next = np.where((frac == 1.0)[:, None], V_in, self.clean + frac[:, None] * (V_in - self.clean))
+            moved = np.any(V_next[self.F] != V[self.F], axis=(1, 2))
+            V = V_next
             u = np.where(held[:, None], 0.0, u)
         self.stats["vertices_held"] += int(held.sum())
         self.stats["final_intersecting_pairs"] = 0      # what the last pass left (or all reverted)

@@ -553,7 +553,8 @@ def _tri_tri_intersect(A, B):
     return hit
 
 
-def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_000) -> np.ndarray:
+def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_000,
+                       active=None) -> np.ndarray:
     """Pairs of faces that intersect, excluding pairs that share a vertex.
 
     Broad phase: a uniform grid whose cell is the median face bounding-box extent; each face
@@ -570,6 +571,9 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
         Grid cell edge (world units); default the median of the faces' largest box extents.
     chunk : int
         Candidate pairs per narrow-phase batch (memory bound).
+    active : (m,) bool, optional
+        Test only the pairs with at least one active face (e.g. the faces that moved since a
+        full test: the other pairs cannot have changed).
 
     Returns
     -------
@@ -607,6 +611,9 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
              | ((cz == ilo[tri, 2]).astype(np.uint8) << 2))
     i, j, si, sj = _pairs_in_cells(cell, tri, start)
     home = (si | sj) == 7
+    if active is not None:
+        act = np.asarray(active, bool)
+        home &= act[i] | act[j]
     i, j = i[home], j[home]
     # then drop pairs whose boxes do not overlap in world units
     overlap = np.all(np.maximum(lo[i], lo[j]) <= np.minimum(hi[i], hi[j]), axis=1)
