@@ -78,8 +78,11 @@ intersection-free by induction. Like the fold guard it only withholds motion: co
 stop at the contact. Backing off by halves instead of all the way (``collision_backoff=0``)
 and holding only the faces' own vertices instead of their 1-ring keeps the parts that touch
 close to the contact rather than frozen where they were ten iterations before: on the
-kimono capture the sleeves meet the body from the third frame on, and the old rule froze
-them there (BENCHMARKS.md, ablation row "contact guard: full revert, 1 ring"). The test costs about as much as a few force evaluations at 35,000 vertices
+kimono capture the sleeves meet the body from about the third frame on, and the old rule
+holds them back from then on. The ablation row "contact guard: full revert, 1 ring" in
+BENCHMARKS.md covers the first five frames only, where contacts are still few; over the
+whole capture, compare ``--set integrator.collision_backoff=0 --set
+integrator.collision_rings=1`` on the command line. The test costs about as much as a few force evaluations at 35,000 vertices
 (BENCHMARKS.md, stage ``contact_guard``), hence not at every iteration.
 ``collision_every = 0`` turns it off; when the starting mesh itself
 intersects (a user template), the guard is off for that deformation and says so in the result.
