@@ -64,7 +64,7 @@ import numpy as np
 
 __all__ = ["EXIT_OK", "EXIT_BAD_INPUT", "EXIT_USAGE", "EXIT_FAILED", "EXIT_INTERRUPTED",
            "EXIT_TERMINATED", "InputError", "TrackingFailed", "Interrupted", "ProgressBar",
-           "parse_weights", "parse_setting", "add_input_arguments", "add_tracking_arguments",
+           "parse_weights", "parse_setting", "apply_settings", "add_input_arguments", "add_tracking_arguments",
            "settings_from_args", "capture_from_namespace", "resolve_frames", "check_frames",
            "read_template", "track_capture", "guarded", "build_parser", "main"]
 
@@ -366,14 +366,20 @@ def settings_from_args(args):
         s.hull_bounds = [lo, hi]
     if getattr(args, "weights", None):
         s.weights = dataclasses.replace(s.weights, **args.weights)
+    return apply_settings(s, getattr(args, "set", None) or [])
+
+
+def apply_settings(settings, pairs):
+    """``settings`` (a TrackerSettings, changed in place and returned) with the ``(name,
+    value)`` pairs of :func:`parse_setting` applied in order."""
     known = _setting_fields()
-    for name, value in getattr(args, "set", None) or []:
+    for name, value in pairs:
         owner, field_name, _ = known[name]
         if owner is None:
-            setattr(s, field_name, value)
+            setattr(settings, field_name, value)
         else:
-            setattr(s, owner, dataclasses.replace(getattr(s, owner), **{field_name: value}))
-    return s
+            setattr(settings, owner, dataclasses.replace(getattr(settings, owner), **{field_name: value}))
+    return settings
 
 
 def capture_from_namespace(args):

@@ -1104,6 +1104,10 @@ def main(argv=None) -> int:
                     help="only measure the ground truth's own texture error on the captures")
     ap.add_argument("--report-only", action="store_true",
                     help="rebuild BENCHMARKS.md and the plots from the stored results")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="a tracker setting for the captures and ablations, as the track verbs' "
+                         "--set (e.g. --set flow_support=0); pair it with --out-dir and --report "
+                         "to keep the committed report")
     ap.add_argument("--out-dir", default=str(OUT_DIR))
     ap.add_argument("--report", default=str(REPORT))
     ap.add_argument("--speed-worker", help=argparse.SUPPRESS)
@@ -1140,6 +1144,14 @@ def main(argv=None) -> int:
         results = save_section(out_dir, "texture_floor", sec)
     else:
         settings = TrackerSettings() if args.vertices is None else TrackerSettings(vertices=args.vertices)
+        if args.set:
+            from elastic_mesh_capture.core import cli as core_cli
+
+            try:
+                pairs = [core_cli.parse_setting(x) for x in args.set]
+            except argparse.ArgumentTypeError as e:
+                ap.error(f"--set: {e}")
+            settings = core_cli.apply_settings(settings, pairs)
         names = ([] if args.captures == "none" else args.captures.split(",")) if args.captures \
             else list(DEFAULT_CAPTURES)
         sys.path.insert(0, str(ROOT / "samples"))
