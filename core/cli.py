@@ -345,8 +345,6 @@ def _default_settings():
 
 def settings_from_args(args):
     """A :class:`core.tracker.TrackerSettings` from parsed tracking arguments."""
-    import dataclasses
-
     s = _default_settings()
     if getattr(args, "vertices", None):
         s.vertices = int(args.vertices)

@@ -72,8 +72,8 @@ towards where they were at the last intersection-free test, with zero velocity, 
 is repeated until no pair is left: in the first four rounds each halves what is left of their
 motion since then (``collision_backoff`` 0.5); what four halvings did not clear goes all the
 way back, with a 1-ring (the rule of ``collision_backoff=0``, used from the first round
-then); after ``collision_passes`` (8) rounds every vertex goes back. Since each test starts from an
-intersection-free state (the initial mesh of a frame), the result of every frame is
+then); after ``collision_passes`` (8) rounds every vertex goes back. Since each test starts
+from an intersection-free state (the initial mesh of a frame), the result of every frame is
 intersection-free by induction. Like the fold guard it only withholds motion: colliding parts
 stop at the contact. Backing off by halves instead of all the way (``collision_backoff=0``)
 and holding only the faces' own vertices instead of their 1-ring keeps the parts that touch
@@ -82,8 +82,10 @@ kimono capture the sleeves meet the body from about the third frame on, and the 
 holds them back from then on. The ablation row "contact guard: full revert, 1 ring" in
 BENCHMARKS.md covers the first five frames only, where contacts are still few; over the
 whole capture, compare ``--set integrator.collision_backoff=0 --set
-integrator.collision_rings=1`` on the command line. The test costs about as much as a few force evaluations at 35,000 vertices
-(BENCHMARKS.md, stage ``contact_guard``), hence not at every iteration.
+integrator.collision_rings=1`` on the command line. The test costs about as much as a few
+force evaluations at 35,000 vertices (BENCHMARKS.md, stage ``contact_guard``), hence not at
+every iteration. After a round's first test, only the pairs with a face that moved are tested
+again (``intersecting_pairs(active=...)``): the others cannot have changed.
 ``collision_every = 0`` turns it off; when the starting mesh itself
 intersects (a user template), the guard is off for that deformation and says so in the result.
 
@@ -385,6 +387,9 @@ def _undo_folds(V, Vn, u, F, cos_max, passes):
     return Vn, u
 
 
+_HALVINGS = 4       # rounds of the contact guard that back off by halves before the old rule
+
+
 class _ContactGuard:
     """The contact guard of the module docstring: keeps the mesh free of intersecting faces."""
 
@@ -429,13 +434,15 @@ class _ContactGuard:
             else:
                 grow = np.zeros(len(V), bool)
                 grow[np.unique(self.F[P].ravel())] = True
-                for _ in range(int(self.s.collision_rings) if k < 4 else max(1, int(self.s.collision_rings))):
-                    grow |= (self._A @ grow.astype(np.int8)) > 0
-                held |= grow
                 # rounds 0-3 halve the motion left; from round 4 (what four halvings did not
                 # clear) the old rule: all the way back, with a 1-ring
-                frac[grow] = frac[grow] * back if k < 4 else 0.0
-                frac[frac <= back ** 4] = 0.0
+                gentle = k < _HALVINGS
+                rings = int(self.s.collision_rings)
+                for _ in range(rings if gentle else max(1, rings)):
+                    grow |= (self._A @ grow.astype(np.int8)) > 0
+                held |= grow
+                frac[grow] = frac[grow] * back if gentle else 0.0
+                frac[frac <= back ** _HALVINGS] = 0.0
             V_next = np.where((frac == 1.0)[:, None], V_in, self.clean + frac[:, None] * (V_in - self.clean))
             moved = np.any(V_next[self.F] != V[self.F], axis=(1, 2))
             V = V_next

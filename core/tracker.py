@@ -426,11 +426,9 @@ def flow_support(V_t, hull_t, frame_t: Frame | None, settings: TrackerSettings):
     return support, (round(frac, 4) if support is not None else f"off: only {frac:.1%} supported")
 
 
-def _inside_silhouettes(V, frame: Frame | None):
+def _inside_silhouettes(V, frame: Frame):
     """(n,) bool: inside the silhouette in every view of ``frame`` that sees the point (a point
-    projecting outside an image is not constrained by it); None without a frame."""
-    if frame is None:
-        return None
+    projecting outside an image is not constrained by it)."""
     inside = np.ones(len(V), bool)
     for view in frame.views:
         cam = view.camera
