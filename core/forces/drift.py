@@ -170,8 +170,8 @@ def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None
         only and the normal part is kept whole: the registration's ends lie on the target
         surface to a fraction of its spacing (what is uncertain is where along it), so the
         pull across the surface is trusted at every distance. (Keeping only the inward part
-        whole, the hull being an upper bound of the shape, tracked worse on both the small
-        kimono and crossing captures: 1.77 and 4.33 % worst drift.)
+        whole, the hull being an upper bound of the shape, was tried and tracked worse on
+        both the small kimono and crossing captures.)
 
     Returns
     -------
