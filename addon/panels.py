@@ -226,6 +226,7 @@ class EMC_PT_track_settings(_Stage, bpy.types.Panel):
         col.prop(t, "flow_hull_resolution")
         col.prop(t, "flow_support")
         col.prop(t, "drift_normal")
+        col.prop(t, "warm_start")
         col = layout.column(align=True)
         col.prop(t, "texture_propagation")
         sub = col.column(align=True)

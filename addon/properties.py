@@ -167,6 +167,12 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
         description="F_d's dead zone takes only its pull along the surface; the pull across "
                     "it (towards the hull) acts at every distance",
         default=True)
+    warm_start: BoolProperty(
+        name="Start From Motion Flow",
+        description="Start each frame's deformation at the motion flow's prediction instead of "
+                    "the previous frame's mesh: follows textured costumes more closely, but "
+                    "untextured limbs keep the flow's errors along their surface",
+        default=False)
     texture_propagation: BoolProperty(
         name="Texture Leadership",
         description="Vertices with significant texture (Eq. 13) lead their surroundings "
@@ -348,6 +354,7 @@ def tracker_settings(settings, root=None):
         vertices=int(i.vertices), hull_resolution=int(i.hull_resolution),
         hull_tolerance=int(i.hull_tolerance), flow_hull_resolution=int(t.flow_hull_resolution),
         flow_support=_f(t.flow_support), drift_normal=bool(t.drift_normal),
+        warm_start="flow" if t.warm_start else "none",
         hull_bounds=volume_bounds(i.volume, root) if i.volume is not None else None,
         visibility_scale=_f(t.visibility_scale), classify_motion=bool(t.classify_motion),
         stiffen=_f(t.stiffen), texture_propagation=bool(t.texture_propagation),

@@ -245,6 +245,11 @@ def _setting_fields():
     return out
 
 
+def _setting_choices() -> dict:
+    from .tracker import WARM_STARTS
+    return {"warm_start": WARM_STARTS}
+
+
 def parse_setting(text: str) -> tuple:
     """``"flow_support=0"`` or ``"integrator.fresh_scale="`` to ``(name, value)``, the value of
     the field's type (booleans: true/false, on/off, yes/no, 1/0).
@@ -270,6 +275,10 @@ def parse_setting(text: str) -> tuple:
             val = low in ("true", "on", "yes", "1")
         elif kind is str:
             val = v
+            choices = _setting_choices().get(k)
+            if choices is not None and val not in choices:
+                raise argparse.ArgumentTypeError(f"setting {k}={v!r}: expected one of "
+                                                 f"{', '.join(choices)}")
         else:
             val = kind(v)
             if not math.isfinite(val):

@@ -113,7 +113,7 @@ from .mesh import vertex_normals
 from .threads import blas_threads, map_threads
 
 __all__ = ["DivergenceError", "IntegratorSettings", "MeshState", "ForceModel", "DeformResult",
-           "deform"]
+           "deform", "guarded_move"]
 
 
 class DivergenceError(RuntimeError):
@@ -452,6 +452,35 @@ class _ContactGuard:
         self.clean = V.copy()
         self.stats["seconds"] += time.perf_counter() - t0
         return V, u
+
+
+def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None):
+    """Move an intersection-free mesh ``V`` to ``V_target`` under the integrator's guards.
+
+    The fold guard and the contact guard of the module docstring treat the whole move as one
+    step: vertices of faces that would flip stay at ``V``, and those of intersecting faces
+    back off towards ``V`` by halves (then all the way), so the result is free of
+    intersecting face pairs whenever ``V`` is. Used to start a frame's deformation from a
+    prediction (:class:`core.tracker.TrackerSettings` ``warm_start``).
+
+    Returns
+    -------
+    V_moved : (n, 3) float64
+    held : int
+        Vertices the guards kept short of ``V_target``.
+    """
+    s = settings or IntegratorSettings()
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int32)
+    Vn = np.array(V_target, dtype=np.float64)
+    u = Vn - V
+    if s.fold_angle < 180.0:
+        Vn, u = _undo_folds(V, Vn, u, F, np.cos(np.radians(s.fold_angle)), s.fold_passes)
+    if s.collision_every > 0:
+        guard = _ContactGuard(V, F, s)
+        Vn, u = guard(Vn, u)
+    held = int(np.count_nonzero(np.any(Vn != np.asarray(V_target, np.float64), axis=1)))
+    return Vn, held
 
 
 def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,

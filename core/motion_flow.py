@@ -346,9 +346,15 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
         Robustness width: a match at distance ``f`` gets weight ``exp(-f^2 / (2 (tau sigma)^2))``
         (default 3).
     damping : float
-        Levenberg-Marquardt damping of the per-neighbourhood solves, relative to the mean
-        eigenvalue (default 0.05): where the surface does not constrain a direction (flat
-        patch, tangential motion) the increment in it shrinks to 0 instead of blowing up.
+        Levenberg-Marquardt damping of the per-neighbourhood rigid solves (the coarse
+        iterations; the fine ones use ``damping_fine``), relative to the mean eigenvalue
+        (default 0.05): where the surface does not constrain a direction (flat patch,
+        tangential motion) the increment in it shrinks to 0 instead of blowing up. Larger
+        values trade recovered tangential motion for less guessing along weakly constrained
+        directions (a limb's axis): on the bumpy ellipsoid of tests/test_motion_flow.py, 0.5
+        recovers clearly less of a 6-degree rotation than 0.05 (asserted there). The tracker's
+        ``flow_damping``; BENCHMARKS.md tracks whole captures with 0.5 ("Whole-capture
+        variants").
     smooth_k : int
         Neighbours per point of the kNN smoothing graphs (default 8).
     spacing : float, optional

@@ -48,7 +48,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from . import classify as _cls
-from .deform import DivergenceError, ForceModel, IntegratorSettings, deform
+from .deform import DivergenceError, ForceModel, IntegratorSettings, deform, guarded_move
 from .forces import Frame, ForceWeights
 from .forces import photometric as _pe
 from .forces.smoothness import Springs, springs_for_mesh
@@ -72,6 +72,10 @@ class TrackError(RuntimeError):
         super().__init__(message)
         self.frame = frame
         self.done = list(done)
+
+
+#: values of :attr:`TrackerSettings.warm_start`
+WARM_STARTS = ("none", "flow")
 
 
 @dataclass
@@ -137,6 +141,24 @@ class TrackerSettings:
     # uncertain along the surface, not across it. Measured in BENCHMARKS.md (ablation row
     # "isotropic drift dead zone").
     drift_normal: bool = True
+    # Where each frame's deformation starts (the paper's loop leaves it open): "none" at the
+    # mesh of t; "flow" at the motion flow's line ends (rigid clusters' fitted motion
+    # included), moved there through the fold and contact guards (core.deform.guarded_move).
+    # From the mesh of t, motions smaller than the drift dead zone are left to the
+    # photometric force, and where it cannot place a vertex the mesh lags (kimono's sleeves
+    # and skin); from the flow, the mesh keeps whatever the flow got wrong along the surface
+    # where no texture can correct it (crossing's uniform legs slide along their axes).
+    # Measured over whole captures in BENCHMARKS.md ("Whole-capture variants"): better on
+    # kimono, worse on the sample and crossing, hence off by default.
+    warm_start: str = "none"
+    # Levenberg-Marquardt damping of the motion flow's coarse rigid solves
+    # (core.motion_flow.motion_flow ``damping``; its docstring says what larger values trade).
+    flow_damping: float = 0.05
+
+    def __post_init__(self):
+        if self.warm_start not in WARM_STARTS:
+            raise ValueError(f"warm_start must be one of {', '.join(WARM_STARTS)}, got "
+                             f"{self.warm_start!r}")
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -335,7 +357,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
         stages["visual_hull"] = time.perf_counter() - ts
         ts = time.perf_counter()
         support, support_info = flow_support(V_t, hull_t, state.frame, settings)
-        starts, ends, _ = motion_flow(V_t, hull[0], faces=F, support=support)
+        starts, ends, _ = motion_flow(V_t, hull[0], faces=F, support=support,
+                                      damping=settings.flow_damping)
         stages["motion_flow"] = time.perf_counter() - ts
         flow = (starts, ends)
 
@@ -371,7 +394,12 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
                        drift_dead_zone=settings.drift_dead_zone,
                        drift_normal=settings.drift_normal)
     callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
-    res = deform(V_t, model, settings.integrator, force_hook=leader, callback=callback)
+    # warm start (see TrackerSettings.warm_start): the frame's deformation starts from the
+    # flow's prediction, through the integrator's fold and contact guards
+    V_start, held = V_t, 0
+    if settings.warm_start == "flow" and flow is not None:
+        V_start, held = guarded_move(V_t, V_t + (flow[1] - flow[0]), F, settings.integrator)
+    res = deform(V_start, model, settings.integrator, force_hook=leader, callback=callback)
     stages.update({k: float(v) for k, v in res.timings.items()})
     stages["deform"] = res.seconds
 
@@ -381,6 +409,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
             "force_means": res.force_means,
             "rigid_clusters": n_clusters,
             "flow_supported": support_info,
+            "warm_start_held": held if settings.warm_start != "none" else None,
             "textured_vertices": int(leader.counts[-1]) if leader is not None and leader.counts else 0,
             "repulsion_pairs": int(res.extras.get("repulsion_pairs", 0) or 0),
             "contact_guard": res.contacts,

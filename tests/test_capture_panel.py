@@ -127,11 +127,12 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     e.forces.zeta, e.tracking.max_iterations, e.initial.vertices = 0.0, 7, 333
     e.tracking.classify_motion, e.tracking.stiffen = False, 3.5
     e.tracking.flow_support, e.tracking.drift_normal = 0.0, False
+    e.tracking.warm_start = True
     e.silhouette.method, e.silhouette.key = 'CHROMA', 'BLUE'
     s = tracker_settings(e)
     assert (s.weights.zeta, s.integrator.max_iterations, s.vertices) == (0.0, 7, 333)
     assert (s.classify_motion, s.stiffen) == (False, 3.5)
-    assert (s.flow_support, s.drift_normal) == (0.0, False)
+    assert (s.flow_support, s.drift_normal, s.warm_start) == (0.0, False, "flow")
     assert (silhouette_settings(e).method, silhouette_settings(e).key) == ("chroma", "blue")
     assert "silhouette" in EMC_PG_settings.bl_rna.properties
 

@@ -312,14 +312,15 @@ def test_set_reaches_any_tracker_setting():
     a = p.parse_args(["track", "--capture", "c", "--out", "t.npz", "--set", "flow_support=0",
                       "--set", "drift_normal=off", "--set", "integrator.fresh_scale=",
                       "--set", "initial_integrator.energy_patience=6", "--max-iterations", "9",
-                      "--set", "integrator.max_iterations=12"])
+                      "--set", "integrator.max_iterations=12", "--set", "warm_start=flow"])
     s = core_cli.settings_from_args(a)
-    assert s.flow_support == 0.0 and s.drift_normal is False
+    assert s.flow_support == 0.0 and s.drift_normal is False and s.warm_start == "flow"
     assert s.integrator.fresh_scale == "" and s.initial_integrator.energy_patience == 6
     assert s.integrator.max_iterations == 12                      # --set is applied last
     assert s.integrator.tol == 0.03                               # the rest keeps its defaults
     for bad, msg in (("flow_suport=0", "unknown tracker setting 'flow_suport'"),
                      ("drift_normal=maybe", "not a valid bool"),
+                     ("warm_start=inertia", "expected one of none, flow"),
                      ("integrator.max_iterations=1.5", "not a valid int"),
                      ("flow_support", "expected NAME=VALUE"),
                      ("weights.alpha=0", "unknown tracker setting")):

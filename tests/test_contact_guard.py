@@ -1,7 +1,7 @@
 """The integrator's contact guard (core.deform): colliding sheets stop at the contact."""
 import numpy as np
 
-from elastic_mesh_capture.core.deform import IntegratorSettings, deform
+from elastic_mesh_capture.core.deform import IntegratorSettings, deform, guarded_move
 from elastic_mesh_capture.core.forces import ForceWeights
 from elastic_mesh_capture.core.mesh import edges, icosphere, self_intersections
 
@@ -71,3 +71,28 @@ def test_backing_off_by_halves_ends_closer_to_the_contact_than_a_full_revert():
         assert self_intersections(res.V, F) == 0, back
         gaps[back] = res.V[half:, 0].min() - res.V[:half, 0].max()
     assert 0 <= gaps[0.5] < gaps[0.0], gaps
+
+
+def test_guarded_move_stops_two_spheres_at_contact_and_keeps_the_rest_of_the_move():
+    """The warm start's move (core.deform.guarded_move): the spheres are moved right through
+    each other in one go; the guard leaves no intersecting pair, and the vertices far from the
+    contact get the whole move."""
+    V, F, half = two_spheres(gap=0.3)
+    shift = np.where(np.arange(len(V))[:, None] < half, 1.0, -1.0) * np.array([0.5, 0, 0])
+    target = V + shift
+    assert self_intersections(target, F) > 100, "the unguarded move passes the spheres through each other"
+    moved, held = guarded_move(V, target, F, IntegratorSettings())
+    assert self_intersections(moved, F) == 0
+    assert 0 < held < len(V)
+    back = np.argmin(V[:half, 0])
+    assert np.allclose(moved[back], target[back])
+    # those that were held stop between where they were and where they were sent
+    t = np.einsum("ij,ij->i", moved - V, shift) / np.einsum("ij,ij->i", shift, shift)
+    assert np.all((t >= -1e-12) & (t <= 1 + 1e-12))
+
+
+def test_guarded_move_without_a_collision_is_the_move_itself():
+    V, F, half = two_spheres(gap=0.3)
+    target = V + np.array([0.1, -0.2, 0.05])
+    moved, held = guarded_move(V, target, F)
+    assert held == 0 and np.array_equal(moved, target)

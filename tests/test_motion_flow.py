@@ -183,3 +183,15 @@ def test_scales_to_35k_points():
     err = np.linalg.norm(ends - _rigid(X), axis=1).mean()
     assert err < 0.2 * np.linalg.norm(_rigid(X) - X, axis=1).mean()
     assert elapsed < 30.0          # generous: the shared 2-core test machine is often loaded
+
+
+def test_more_damping_recovers_less_of_a_rotation(clouds):
+    """``damping`` (the tracker's ``flow_damping``) shrinks the coarse rigid increments in weakly
+    constrained directions, and with them some of a real rotation: what its docstring says."""
+    X, Ys, _, _ = clouds
+    Y, truth = _rigid(Ys), _rigid(X)
+    rel = {}
+    for d in (0.05, 0.5):
+        ends = motion_flow(X, Y, damping=d)[1]
+        rel[d] = np.linalg.norm(ends - truth, axis=1).mean() / np.linalg.norm(truth - X, axis=1).mean()
+    assert rel[0.05] < 0.2 and rel[0.5] > 1.5 * rel[0.05], rel

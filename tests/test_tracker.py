@@ -102,3 +102,26 @@ def test_a_camera_missing_a_frame_is_skipped_with_a_warning(tmp_path):
     frame = loader.frame(1)
     assert "cam1" not in [c.name for c in frame.cameras] and len(frame.views) == 5
     assert any("cam1" in w and "frame 1" in w for w in warnings)
+
+
+def test_warm_start_begins_the_frame_at_the_flow_prediction(capture):
+    """warm_start="flow": the deformation of a frame starts from the motion flow's prediction,
+    so with a single iteration the mesh has already moved with the sphere; from the mesh of t
+    it has not."""
+    loader = FrameLoader(capture)
+    shift = sphere_center(1) - sphere_center(0)
+    moved = {}
+    for ws in ("none", "flow"):
+        res = list(tracker.track(loader.frame, [0, 1], _settings(
+            warm_start=ws, integrator=IntegratorSettings(max_iterations=1))))
+        moved[ws] = (res[1].V - res[0].V).mean(axis=0)
+        assert res[1].diagnostics["self_intersections"] == 0
+        held = res[1].diagnostics["warm_start_held"]
+        assert (held is None) if ws == "none" else isinstance(held, int)
+    err = {ws: np.linalg.norm(m - shift) / np.linalg.norm(shift) for ws, m in moved.items()}
+    assert err["flow"] < 0.3 < err["none"], err
+
+
+def test_an_unknown_warm_start_is_an_error_naming_the_choices():
+    with pytest.raises(ValueError, match="none, flow"):
+        tracker.TrackerSettings(warm_start="inertia")

@@ -413,7 +413,7 @@ def bench_capture(data: CaptureData, settings, args, log=print) -> tuple[dict, d
     out["flow"] = flow_accuracy(data, done, Vs, F, binding, settings)
     out["seconds"] = time.perf_counter() - t_start
     return out, {"V": Vs, "F": F, "frames": done, "binding": binding, "seconds": run["seconds"],
-                 "diagnostics": run["diagnostics"]}
+                 "diagnostics": run["diagnostics"], "hulls": hulls}
 
 
 def gt_motion(data: CaptureData, frames) -> dict:
@@ -472,8 +472,9 @@ def flow_accuracy(data: CaptureData, frames, Vs, F, binding, settings, pairs: in
         g = tied(f1) - tied(f0)
         hull0, hull1 = T.flow_hull(fr0, st), T.flow_hull(fr1, st)
         sup, _ = T.flow_support(X, hull0, fr0, st)
-        ends = {"plain": motion_flow(X, hull1[0], faces=F)[1]}
-        ends["support"] = ends["plain"] if sup is None else motion_flow(X, hull1[0], faces=F, support=sup)[1]
+        kw = {"faces": F, "damping": st.flow_damping}
+        ends = {"plain": motion_flow(X, hull1[0], **kw)[1]}
+        ends["support"] = ends["plain"] if sup is None else motion_flow(X, hull1[0], support=sup, **kw)[1]
         for p, nm in enumerate(data.part_names):
             sel = labels == p
             if not sel.any():
@@ -539,6 +540,69 @@ def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print
             "iou_per_frame": [d["iou_min"] for d in pf]})
     return {"capture": data.name, "frames": [int(f) for f in frames], "variants": rows,
             "seconds": time.perf_counter() - t0}
+
+
+#: Whole-capture variants of the tracker (``--set`` strings), each run on every benchmarked
+#: capture from its frame-0 mesh: choices whose effect builds up over a capture, which the
+#: five-frame ablations cannot show.
+CAPTURE_VARIANTS = {
+    "warm start from the flow": ["warm_start=flow"],
+    "warm start from the flow, 25 iterations": ["warm_start=flow", "integrator.max_iterations=25"],
+    "flow damping 0.5": ["flow_damping=0.5"],
+}
+
+
+def bench_variants(runs: dict, settings, log=print) -> dict:
+    """Every :data:`CAPTURE_VARIANTS` entry on every capture of ``runs`` (name -> (data, run))
+    against the defaults' run: worst-frame drift, minimum IoU, self-intersections, legs kept
+    apart where the hull fuses them, seconds per frame."""
+    import copy
+
+    from elastic_mesh_capture.core import cli as core_cli
+
+    t0 = time.perf_counter()
+    out = {}
+    for name, (data, full) in runs.items():
+        frames, F, V0 = full["frames"], full["F"], full["V"][0]
+        resume = {"frame": frames[0], "V": V0, "V_prev": V0, "faces": F, "rest": V0}
+        rows = {}
+        for vname, sets in {"defaults": None, **CAPTURE_VARIANTS}.items():
+            if sets is None:
+                Vs, secs, err = full["V"], full["seconds"][1:], None
+            else:
+                log(f"[variant {data.name}] {vname}")
+                st = core_cli.apply_settings(copy.deepcopy(settings),
+                                             [core_cli.parse_setting(x) for x in sets])
+                run = run_tracker(data, frames, st, resume=resume, log=log)
+                Vs, secs, err = run["V"], run["seconds"][1:], run["error"]
+            pf = [frame_metrics(V, F, data, f, full["binding"]) for f, V in zip(frames, Vs)]
+            row = summarize_method(pf[1:] if len(pf) > 1 else pf, {
+                "set": sets or [], "frames_done": len(Vs), "error": err,
+                "seconds_per_frame_median": float(np.median(secs)) if len(secs) else float("nan"),
+                "drift_per_frame": [d["drift_mean"] for d in pf]})
+            if "left_leg" in data.part_names and "right_leg" in data.part_names:
+                legs = legs_section(data, frames, Vs, F, full["binding"], full["hulls"])
+                fused = [r for r in legs["frames"] if r["hull_components"] < 2]
+                row["legs_fused"] = len(fused)
+                row["legs_apart"] = sum(1 for r in fused if r.get("track_components", 0) >= 2
+                                        and (r.get("track_gap") or 0) > 0)
+            rows[vname] = row
+        out[data.name] = rows
+    return {"captures": out, "seconds": time.perf_counter() - t0}
+
+
+def variants_table(var: dict) -> list[str]:
+    L = ["| capture | variant | `--set` | worst-frame drift | IoU min | self-int. | legs apart | s / frame |",
+         "|---|---|---|---|---|---|---|---|"]
+    for cap, rows in var["captures"].items():
+        for name, r in rows.items():
+            legs = f"{r['legs_apart']} of {r['legs_fused']}" if "legs_fused" in r else "n/a"
+            sets = " ".join(f"`{x}`" for x in r.get("set", [])) or "(none)"
+            L.append(f"| {cap} | {name} | {sets} | {_pct(r.get('drift_mean_worst'))} | "
+                     f"{_num(r.get('iou_min'), '{:.4f}')} | {_num(r.get('self_intersections_max'))} | "
+                     f"{legs} | {_num(r.get('seconds_per_frame_median'), '{:.1f}')}"
+                     + (" (stopped)" if isinstance(r.get("error"), str) else "") + " |")
+    return L
 
 
 # ============================================================================================
@@ -927,6 +991,17 @@ def build_report(results: dict) -> str:
                                            f"{fl:.2f}.", ""] if fl is not None else [])
         L += ["The paper's claims (Sec. 3.1):", ""] + paper_claims(ab) + [""]
         L += [f"![ablations](docs/benchmarks/ablations_drift.png)", ""]
+    var = results.get("variants")
+    if var:
+        L += ["## Whole-capture variants", "",
+              "Each variant tracks the whole capture from the defaults' frame-0 mesh (the effect of "
+              "these choices builds up over the frames, which the five-frame ablations above cannot "
+              "show); drift, IoU and self-intersections as in the capture sections, *legs apart* "
+              "as in \"Legs that cross and touch\". *warm start*: `TrackerSettings.warm_start` "
+              "(each frame's deformation starts from the motion flow's prediction instead of the "
+              "mesh of t); *flow damping*: the motion flow's coarse rigid solves "
+              "(`core.motion_flow`, `damping`).", "", _section_run(var), ""]
+        L += variants_table(var) + [""]
     i3 = results.get("issue3")
     if i3:
         L += ["## Issue 3 checks (visual hull, initial mesh)", "",
@@ -1096,6 +1171,8 @@ def main(argv=None) -> int:
     ap.add_argument("--speed-frames", type=int, default=4)
     ap.add_argument("--skip-nricp", action="store_true")
     ap.add_argument("--skip-ablations", action="store_true")
+    ap.add_argument("--skip-variants", action="store_true",
+                    help="skip the whole-capture variants (CAPTURE_VARIANTS: warm start, ...)")
     ap.add_argument("--skip-issue3", action="store_true")
     ap.add_argument("--skip-dome-check", action="store_true", help="skip tools/check_visual_hull.py")
     ap.add_argument("--skip-speed", action="store_true")
@@ -1178,6 +1255,11 @@ def main(argv=None) -> int:
             ab["command"] = command
             ab["run"] = _run_info(ab["seconds"])
             save_section(out_dir, "ablations", ab)
+        if not args.skip_variants and runs:
+            var = bench_variants(runs, settings)
+            var["command"] = command
+            var["run"] = _run_info(var["seconds"])
+            save_section(out_dir, "variants", var)
         if not args.skip_issue3:
             sample = runs.get("sample")
             i3 = bench_issue3(sample[0] if sample else None, sample[1] if sample else None, settings, args)
