@@ -398,7 +398,9 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     # flow's prediction, through the integrator's fold and contact guards
     V_start, held = V_t, 0
     if settings.warm_start == "flow" and flow is not None:
+        ts = time.perf_counter()
         V_start, held = guarded_move(V_t, V_t + (flow[1] - flow[0]), F, settings.integrator)
+        stages["warm_start"] = time.perf_counter() - ts
     res = deform(V_start, model, settings.integrator, force_hook=leader, callback=callback)
     stages.update({k: float(v) for k, v in res.timings.items()})
     stages["deform"] = res.seconds

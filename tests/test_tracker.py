@@ -118,6 +118,7 @@ def test_warm_start_begins_the_frame_at_the_flow_prediction(capture):
         assert res[1].diagnostics["self_intersections"] == 0
         held = res[1].diagnostics["warm_start_held"]
         assert (held is None) if ws == "none" else isinstance(held, int)
+        assert ("warm_start" in res[1].diagnostics["stage_seconds"]) == (ws == "flow")
     err = {ws: np.linalg.norm(m - shift) / np.linalg.norm(shift) for ws, m in moved.items()}
     assert err["flow"] < 0.3 < err["none"], err
 
