@@ -444,6 +444,15 @@ def legs_section(data: CaptureData, frames, Vs, F, binding, hulls) -> dict:
     return {"z_cut": z_cut, "frames": rows}
 
 
+def legs_kept_apart(legs: dict) -> tuple[list, list]:
+    """Frames of :func:`legs_section` where the per-frame hull fuses the legs, and those of them
+    where the tracked mesh keeps them as two pieces with a positive gap."""
+    fused = [r["frame"] for r in legs["frames"] if r["hull_components"] < 2]
+    apart = [r["frame"] for r in legs["frames"] if r["hull_components"] < 2 and
+             r.get("track_components", 0) >= 2 and (r.get("track_gap") or 0) > 0]
+    return fused, apart
+
+
 def flow_accuracy(data: CaptureData, frames, Vs, F, binding, settings, pairs: int = 4) -> dict:
     """The motion flow's error against the ground truth's motion, per part, with and without
     the support (core.motion_flow, "Support"), on ``pairs`` frame pairs spread over the track.
@@ -581,11 +590,9 @@ def bench_variants(runs: dict, settings, log=print) -> dict:
                 "seconds_per_frame_median": float(np.median(secs)) if len(secs) else float("nan"),
                 "drift_per_frame": [d["drift_mean"] for d in pf]})
             if "left_leg" in data.part_names and "right_leg" in data.part_names:
-                legs = legs_section(data, frames, Vs, F, full["binding"], full["hulls"])
-                fused = [r for r in legs["frames"] if r["hull_components"] < 2]
-                row["legs_fused"] = len(fused)
-                row["legs_apart"] = sum(1 for r in fused if r.get("track_components", 0) >= 2
-                                        and (r.get("track_gap") or 0) > 0)
+                fused, apart = legs_kept_apart(legs_section(data, frames, Vs, F, full["binding"],
+                                                            full["hulls"]))
+                row["legs_fused"], row["legs_apart"] = len(fused), len(apart)
             rows[vname] = row
         out[data.name] = rows
     return {"captures": out, "seconds": time.perf_counter() - t0}
@@ -867,9 +874,7 @@ def legs_table(legs: dict, height: float) -> list[str]:
         L.append(f"| {r['frame']} | {_pct(r['gt_gap'])} | {r['hull_components']} | "
                  f"{r.get('track_components', 'n/a')} | {_pct(r.get('track_gap'))} | "
                  f"{_num(r.get('gt_crotch'), '{:.3f}')} | {_num(r.get('track_crotch'), '{:.3f}')} |")
-    fused = [r["frame"] for r in legs["frames"] if r["hull_components"] < 2]
-    apart = [r["frame"] for r in legs["frames"] if r["hull_components"] < 2 and
-             r.get("track_components", 0) >= 2 and (r.get("track_gap") or 0) > 0]
+    fused, apart = legs_kept_apart(legs)
     L += ["", f"The per-frame hull fuses the legs (one piece) at frames {fused or 'none'}; at "
           f"{len(apart)} of those {len(fused)} frames the tracked mesh keeps them as two pieces "
           "with a positive gap."]
