@@ -245,11 +245,6 @@ def _setting_fields():
     return out
 
 
-def _setting_choices() -> dict:
-    from .tracker import WARM_STARTS
-    return {"warm_start": WARM_STARTS}
-
-
 def parse_setting(text: str) -> tuple:
     """``"flow_support=0"`` or ``"integrator.fresh_scale="`` to ``(name, value)``, the value of
     the field's type (booleans: true/false, on/off, yes/no, 1/0).
@@ -275,16 +270,18 @@ def parse_setting(text: str) -> tuple:
             val = low in ("true", "on", "yes", "1")
         elif kind is str:
             val = v
-            choices = _setting_choices().get(k)
-            if choices is not None and val not in choices:
-                raise argparse.ArgumentTypeError(f"setting {k}={v!r}: expected one of "
-                                                 f"{', '.join(choices)}")
         else:
             val = kind(v)
             if not math.isfinite(val):
                 raise ValueError(v)
     except ValueError:
         raise argparse.ArgumentTypeError(f"setting {k}={v!r} is not a valid {kind.__name__}") from None
+    if known[k][0] is None:              # TrackerSettings' own checks (e.g. warm_start's choices)
+        from .tracker import TrackerSettings
+        try:
+            dataclasses.replace(TrackerSettings(), **{k: val})
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(f"setting {e}") from None
     return k, val
 
 

@@ -472,14 +472,15 @@ def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None):
     s = settings or IntegratorSettings()
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int32)
-    Vn = np.array(V_target, dtype=np.float64)
+    target = np.asarray(V_target, np.float64)
+    Vn = target.copy()
     u = Vn - V
     if s.fold_angle < 180.0:
         Vn, u = _undo_folds(V, Vn, u, F, np.cos(np.radians(s.fold_angle)), s.fold_passes)
     if s.collision_every > 0:
         guard = _ContactGuard(V, F, s)
         Vn, u = guard(Vn, u)
-    held = int(np.count_nonzero(np.any(Vn != np.asarray(V_target, np.float64), axis=1)))
+    held = int(np.count_nonzero(np.any(Vn != target, axis=1)))
     return Vn, held
 
 

@@ -157,8 +157,8 @@ class TrackerSettings:
 
     def __post_init__(self):
         if self.warm_start not in WARM_STARTS:
-            raise ValueError(f"warm_start must be one of {', '.join(WARM_STARTS)}, got "
-                             f"{self.warm_start!r}")
+            raise ValueError(f"warm_start={self.warm_start!r}: expected one of "
+                             f"{', '.join(WARM_STARTS)}")
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -396,7 +396,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
     # warm start (see TrackerSettings.warm_start): the frame's deformation starts from the
     # flow's prediction, through the integrator's fold and contact guards
-    V_start, held = V_t, 0
+    V_start, held = V_t, None
     if settings.warm_start == "flow" and flow is not None:
         ts = time.perf_counter()
         V_start, held = guarded_move(V_t, V_t + (flow[1] - flow[0]), F, settings.integrator)
@@ -411,7 +411,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
             "force_means": res.force_means,
             "rigid_clusters": n_clusters,
             "flow_supported": support_info,
-            "warm_start_held": held if settings.warm_start != "none" else None,
+            "warm_start_held": held,
             "textured_vertices": int(leader.counts[-1]) if leader is not None and leader.counts else 0,
             "repulsion_pairs": int(res.extras.get("repulsion_pairs", 0) or 0),
             "contact_guard": res.contacts,
