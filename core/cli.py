@@ -276,12 +276,15 @@ def parse_setting(text: str) -> tuple:
                 raise ValueError(v)
     except ValueError:
         raise argparse.ArgumentTypeError(f"setting {k}={v!r} is not a valid {kind.__name__}") from None
-    if known[k][0] is None:              # TrackerSettings' own checks (e.g. warm_start's choices)
-        from .tracker import TrackerSettings
-        try:
-            dataclasses.replace(TrackerSettings(), **{k: val})
-        except ValueError as e:
-            raise argparse.ArgumentTypeError(f"setting {e}") from None
+    # the settings' own checks (warm_start's choices, collision_release's force names, ...)
+    from .tracker import TrackerSettings
+    owner, name = known[k][0], known[k][1]
+    base = TrackerSettings() if owner is None else getattr(TrackerSettings(), owner)
+    try:
+        dataclasses.replace(base, **{name: val})
+    except ValueError as e:
+        prefix = "" if owner is None else owner + "."
+        raise argparse.ArgumentTypeError(f"setting {prefix}{e}") from None
     return k, val
 
 

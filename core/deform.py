@@ -86,6 +86,24 @@ integrator.collision_rings=1`` on the command line. The test costs about as much
 force evaluations at 35,000 vertices (BENCHMARKS.md, stage ``contact_guard``), hence not at
 every iteration. After a round's first test, only the pairs with a face that moved are tested
 again (``intersecting_pairs(active=...)``): the others cannot have changed.
+Two refinements of the contact response, off by default here and on for tracking
+(:class:`core.tracker.TrackerSettings`; measured there):
+
+* *Sliding* (``collision_slide`` rounds, default 0). Before any backing off, each vertex of an
+  intersecting face loses only the part of its motion since the last clean test that goes
+  through the faces it collides with: for every pair, the other face's normal at the clean
+  state, turned to the side the vertex was on, is summed per vertex, and the motion's negative
+  component along that direction is removed (from the velocity too). What the slide does not
+  clear is backed off by halves as above. A sleeve pressed against the body keeps moving along
+  it instead of stopping where it touched.
+* *Releasing* (``collision_release``, force names joined by ``"+"``, default none). A vertex
+  the guard has held once loses those forces for the rest of the deformation. In a contact
+  the motion flow is least reliable: the coarse hull of ``t+1`` fuses the sheets that touch,
+  and both are registered onto its one surface, so F_d keeps pushing them into each other
+  (on kimono, with the guard's held vertices traced over one frame, F_d was the largest
+  force along their motion into the contact, about twice F_s). Released, they are placed by
+  the other forces.
+
 ``collision_every = 0`` turns it off; when the starting mesh itself
 intersects (a user template), the guard is off for that deformation and says so in the result.
 
@@ -148,9 +166,26 @@ class IntegratorSettings:
     collision_rings: int = 0
     collision_passes: int = 8
     collision_backoff: float = 0.5
+    collision_slide: int = 0             # rounds of the contact guard that slide (see above)
+    collision_release: str = ""          # forces the guard's held vertices lose, "+"-joined
     energy_patience: int = 0
     energy_tol: float = 0.005
     fresh_scale: str = ""                # forces normalised afresh (core.forces; tracking: F_s)
+
+    def __post_init__(self):
+        self.released_forces()
+        if int(self.collision_slide) < 0:
+            raise ValueError(f"collision_slide={self.collision_slide}: expected 0 or more rounds")
+
+    def released_forces(self) -> tuple:
+        """The force names of :attr:`collision_release` (empty when it is off)."""
+        names = tuple(n.strip() for n in str(self.collision_release).split("+") if n.strip())
+        bad = [n for n in names if n not in FORCE_NAMES]
+        if bad:
+            raise ValueError(f"collision_release={self.collision_release!r}: {', '.join(map(repr, bad))} "
+                             f"is not a force; expected names from {', '.join(FORCE_NAMES)} "
+                             "joined by '+'")
+        return names
 
 
 @dataclass
@@ -400,7 +435,9 @@ class _ContactGuard:
         self.s = settings
         self._pairs = intersecting_pairs
         self.stats = {"checks": 0, "intersecting_pairs_found": 0, "vertices_held": 0,
-                      "full_reverts": 0, "seconds": 0.0, "final_intersecting_pairs": None}
+                      "vertices_slid": 0, "full_reverts": 0, "seconds": 0.0,
+                      "final_intersecting_pairs": None}
+        self.last_held = np.zeros(len(V), bool)    # the vertices the last call held back
         t0 = time.perf_counter()
         start = len(intersecting_pairs(V, F))
         self.enabled = settings.collision_every > 0 and start == 0
@@ -421,13 +458,20 @@ class _ContactGuard:
         frac = np.ones(len(V))                 # how much of its motion since `clean` a vertex keeps
         back = float(self.s.collision_backoff)
         moved = None             # faces moved by the last round: only their pairs can change
-        for k in range(max(1, int(self.s.collision_passes)) + 1):
+        slide = int(self.s.collision_slide)
+        for k in range(max(1, int(self.s.collision_passes)) + slide + 1):
             P = self._pairs(V, self.F, active=moved)
             if len(P) == 0:
                 break
             if k == 0:
                 self.stats["intersecting_pairs_found"] += int(len(P))
-            if k == self.s.collision_passes:          # last resort: the whole step back
+            if k < slide:
+                V_next, u = self._slide(V, u, P)
+                moved = np.any(V_next[self.F] != V[self.F], axis=(1, 2))
+                moved[P.ravel()] = True        # a pair the slide left as it was is still there
+                V = V_in = V_next
+                continue
+            if k == self.s.collision_passes + slide:   # last resort: the whole step back
                 held[:] = True
                 frac[:] = 0.0
                 self.stats["full_reverts"] += 1
@@ -436,7 +480,7 @@ class _ContactGuard:
                 grow[np.unique(self.F[P].ravel())] = True
                 # rounds 0-3 halve the motion left; from round 4 (what four halvings did not
                 # clear) the old rule: all the way back, with a 1-ring
-                gentle = k < _HALVINGS
+                gentle = k - slide < _HALVINGS
                 rings = int(self.s.collision_rings)
                 for _ in range(rings if gentle else max(1, rings)):
                     grow |= (self._A @ grow.astype(np.int8)) > 0
@@ -447,10 +491,36 @@ class _ContactGuard:
             moved = np.any(V_next[self.F] != V[self.F], axis=(1, 2))
             V = V_next
             u = np.where(held[:, None], 0.0, u)
+        self.last_held = held
         self.stats["vertices_held"] += int(held.sum())
         self.stats["final_intersecting_pairs"] = 0      # what the last pass left (or all reverted)
         self.clean = V.copy()
         self.stats["seconds"] += time.perf_counter() - t0
+        return V, u
+
+    def _slide(self, V, u, P):
+        """Take out of each colliding vertex's motion since ``clean`` the part that goes
+        through the faces it collides with; the part along them is kept."""
+        C, F = self.clean, self.F
+        n = np.cross(C[F[:, 1]] - C[F[:, 0]], C[F[:, 2]] - C[F[:, 0]])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        m = np.zeros_like(V)
+        for a, b in ((P[:, 0], P[:, 1]), (P[:, 1], P[:, 0])):
+            vs = F[a]                                          # (p, 3) vertices of one face
+            nb = n[b]                                          # the other face's normal
+            side = np.sign(np.einsum("pkj,pj->pk", C[vs] - C[F[b, 0]][:, None, :], nb))
+            np.add.at(m, vs.ravel(), (side[:, :, None] * nb[:, None, :]).reshape(-1, 3))
+        ln = np.linalg.norm(m, axis=1)
+        idx = np.flatnonzero(ln > 0)
+        m = m[idx] / ln[idx, None]
+        d = V[idx] - C[idx]
+        dn = np.minimum(np.einsum("ij,ij->i", d, m), 0.0)
+        V = V.copy()
+        V[idx] = C[idx] + d - dn[:, None] * m
+        u = u.copy()
+        un = np.minimum(np.einsum("ij,ij->i", u[idx], m), 0.0)
+        u[idx] -= un[:, None] * m
+        self.stats["vertices_slid"] += int(np.count_nonzero(dn < 0))
         return V, u
 
 
@@ -532,14 +602,22 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     quiet = 0
     result = DeformResult(V, 0, False)
     guard = _ContactGuard(V, model.F, s)
+    release = s.released_forces()
+    released = np.zeros(len(V), bool)      # vertices the contact guard has held this deformation
     raw, extra = {}, {}
     best_E, best_V, since_best = np.inf, None, 0
     for it in range(int(s.max_iterations)):
         if it and s.collision_every > 0 and it % s.collision_every == 0:
             V, u = guard(V, u)
+            if release:
+                released |= guard.last_held
         if state is None or it % max(1, s.refresh_every) == 0:
             state = model.refresh(V)
         raw, extra = model.forces(V, state)
+        if release and released.any():
+            for name in release:
+                if name in raw:
+                    raw[name] = np.where(released[:, None], 0.0, raw[name])
         bad = [k for k, f in raw.items() if not np.all(np.isfinite(f))]
         if bad:
             raise DivergenceError(it, "non-finite values in the raw force(s) " + ", ".join(bad), V)
@@ -600,6 +678,8 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     V, u = guard(V, u)
     result.V = V
     result.contacts = guard.stats
+    if release:
+        guard.stats["vertices_released"] = int(released.sum())
     model.timings["contact_guard"] = [guard.stats["seconds"]]
     result.force_means = {k: float(np.linalg.norm(f, axis=1).mean()) for k, f in raw.items()}
     result.extras = extra

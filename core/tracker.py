@@ -94,8 +94,16 @@ class TrackerSettings:
     # height, minimum IoU within 0.01; the ablation row "80 iterations" in BENCHMARKS.md) at
     # half the cost.
     # fresh_scale: F_s normalised afresh at every iteration (core.forces, "F_s afresh").
+    # collision_slide=1, collision_release="drift": the contact guard lets colliding vertices
+    # slide along what they touch and takes F_d from the vertices it held (core.deform,
+    # "Contact guard"). Over whole captures, against the guard without them (BENCHMARKS.md,
+    # "Whole-capture variants", row "contact guard without sliding or releasing"). In
+    # ad-hoc runs on kimono-full from the same frame-0 mesh, sliding alone gave 1.31 % worst
+    # drift and 0.926 minimum IoU, releasing alone 1.26 % and 0.921, both 1.23 % and 0.931,
+    # against 1.41 % and 0.912 without either.
     integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(
-        max_iterations=40, tol=0.03, fresh_scale="silhouette"))
+        max_iterations=40, tol=0.03, fresh_scale="silhouette", collision_slide=1,
+        collision_release="drift"))
     # The intra-frame deformation of frame 0 stops by the energy rule (core.deform: mean E_e
     # without a new low by 0.5 % for 4 iterations; it returns the best iterate), within 60.
     # The displacement rule was never met within 150 on the small captures; the sample's

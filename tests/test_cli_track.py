@@ -318,10 +318,16 @@ def test_set_reaches_any_tracker_setting():
     assert s.integrator.fresh_scale == "" and s.initial_integrator.energy_patience == 6
     assert s.integrator.max_iterations == 12                      # --set is applied last
     assert s.integrator.tol == 0.03                               # the rest keeps its defaults
+    assert s.integrator.collision_slide == 1 and s.integrator.collision_release == "drift"
+    s = core_cli.settings_from_args(p.parse_args(
+        ["track", "--capture", "c", "--out", "t.npz", "--set", "integrator.collision_release=",
+         "--set", "integrator.collision_slide=0"]))
+    assert s.integrator.released_forces() == () and s.integrator.collision_slide == 0
     for bad, msg in (("flow_suport=0", "unknown tracker setting 'flow_suport'"),
                      ("drift_normal=maybe", "not a valid bool"),
                      ("warm_start=inertia", "expected one of none, flow"),
                      ("integrator.max_iterations=1.5", "not a valid int"),
+                     ("integrator.collision_release=drfit", "'drfit' is not a force"),
                      ("flow_support", "expected NAME=VALUE"),
                      ("weights.alpha=0", "unknown tracker setting")):
         with pytest.raises(argparse.ArgumentTypeError, match=msg):

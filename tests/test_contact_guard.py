@@ -1,5 +1,6 @@
 """The integrator's contact guard (core.deform): colliding sheets stop at the contact."""
 import numpy as np
+import pytest
 
 from elastic_mesh_capture.core.deform import IntegratorSettings, deform, guarded_move
 from elastic_mesh_capture.core.forces import ForceWeights
@@ -23,6 +24,9 @@ class PushTogether:
 
     def forces(self, V, state):
         return {"drift": self.dir.copy()}, {}
+
+    def _time(self, name, t0):          # the integrator times a force hook through the model
+        pass
 
 
 def two_spheres(gap=0.3):
@@ -96,3 +100,57 @@ def test_guarded_move_without_a_collision_is_the_move_itself():
     target = V + np.array([0.1, -0.2, 0.05])
     moved, held = guarded_move(V, target, F)
     assert held == 0 and np.array_equal(moved, target)
+
+
+def test_sliding_keeps_the_motion_along_the_contact():
+    """collision_slide: the colliding vertices lose only the part of their motion that goes
+    through the other sphere; their motion along it (here +y) is kept, where backing off by
+    halves loses it with the rest."""
+    V, F, half = two_spheres(gap=0.3)
+    left = np.arange(len(V)) < half
+    shift = np.where(left[:, None], [0.2, 0.3, 0.0], [-0.2, 0.0, 0.0])
+    target = V + shift
+    moved0, _ = guarded_move(V, target, F, IntegratorSettings(collision_slide=0))
+    held = left & np.any(moved0 != target, axis=1)     # the left sphere's vertices in the contact
+    assert held.sum() > 10
+    kept = {}
+    for slide in (0, 1):
+        moved, _ = guarded_move(V, target, F, IntegratorSettings(collision_slide=slide))
+        assert self_intersections(moved, F) == 0, slide
+        kept[slide] = float(np.mean((moved - V)[held, 1]) / 0.3)
+    assert kept[1] > 0.75 and kept[0] < 0.5, kept
+
+
+def test_the_guard_s_held_vertices_lose_the_released_force():
+    """collision_release='drift': from the first check that holds a vertex on, F_d is zero
+    there for the rest of the deformation (the force hook sees the raw forces); without it
+    F_d keeps pushing every vertex."""
+    V, F, half = two_spheres()
+    model = PushTogether(V, F, half)
+    base = dict(max_iterations=12, tol=0.0, fold_angle=180.0, divergence_travel=10.0,
+                collision_every=5)
+    for release in ("", "drift"):
+        zero_rows = []
+
+        def hook(V, Ft, raw, state, extras):
+            zero_rows.append(int(np.count_nonzero(~raw["drift"].any(axis=1))))
+            return Ft
+
+        res = deform(V, model, IntegratorSettings(**base, collision_release=release),
+                     force_hook=hook)
+        assert self_intersections(res.V, F) == 0, release
+        assert res.contacts["vertices_held"] > 0
+        if not release:
+            assert zero_rows == [0] * 12
+        else:
+            assert zero_rows[:5] == [0] * 5               # before the first check (iteration 5)
+            assert 0 < zero_rows[5] <= zero_rows[-1] < len(V)
+            assert zero_rows[-1] <= res.contacts["vertices_released"]
+
+
+def test_collision_release_names_forces():
+    with pytest.raises(ValueError, match="'drif' is not a force"):
+        IntegratorSettings(collision_release="drif")
+    assert IntegratorSettings(collision_release="drift+inertia").released_forces() == ("drift", "inertia")
+    with pytest.raises(ValueError, match="collision_slide"):
+        IntegratorSettings(collision_slide=-1)

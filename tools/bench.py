@@ -558,6 +558,8 @@ CAPTURE_VARIANTS = {
     "warm start from the flow": ["warm_start=flow"],
     "warm start from the flow, 25 iterations": ["warm_start=flow", "integrator.max_iterations=25"],
     "flow damping 0.5": ["flow_damping=0.5"],
+    "contact guard without sliding or releasing": ["integrator.collision_slide=0",
+                                                   "integrator.collision_release="],
 }
 
 
