@@ -96,13 +96,15 @@ Two refinements of the contact response, off by default here and on for tracking
   component along that direction is removed (from the velocity too). What the slide does not
   clear is backed off by halves as above. A sleeve pressed against the body keeps moving along
   it instead of stopping where it touched.
-* *Releasing* (``collision_release``, force names joined by ``"+"``, default none). A vertex
-  the guard has held once loses those forces for the rest of the deformation. In a contact
+* *Releasing* (``collision_release``, force names joined by ``"+"``, default none). The
+  vertices the guard's latest test held lose those forces until its next test. In a contact
   the motion flow is least reliable: the coarse hull of ``t+1`` fuses the sheets that touch,
-  and both are registered onto its one surface, so F_d keeps pushing them into each other
-  (on kimono, with the guard's held vertices traced over one frame, F_d was the largest
-  force along their motion into the contact, about twice F_s). Released, they are placed by
-  the other forces.
+  and both are registered onto its one surface, so F_d keeps pushing them into each other.
+  F_s does the same where a lagging sheet's contour generators are pulled in across the
+  sheet beneath it. On kimono, with the guard's held vertices traced over one frame, F_d was
+  the largest force along their motion into the contact, about twice F_s; with F_d
+  released, F_s was. Released, the vertices are placed by the other forces instead of
+  pushing, being held and pushing again.
 
 ``collision_every = 0`` turns it off; when the starting mesh itself
 intersects (a user template), the guard is off for that deformation and says so in the result.
@@ -603,14 +605,16 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     result = DeformResult(V, 0, False)
     guard = _ContactGuard(V, model.F, s)
     release = s.released_forces()
-    released = np.zeros(len(V), bool)      # vertices the contact guard has held this deformation
+    released = np.zeros(len(V), bool)      # the vertices the guard's latest test held
+    ever_released = released.copy()
     raw, extra = {}, {}
     best_E, best_V, since_best = np.inf, None, 0
     for it in range(int(s.max_iterations)):
         if it and s.collision_every > 0 and it % s.collision_every == 0:
             V, u = guard(V, u)
             if release:
-                released |= guard.last_held
+                released = guard.last_held.copy()
+                ever_released |= released
         if state is None or it % max(1, s.refresh_every) == 0:
             state = model.refresh(V)
         raw, extra = model.forces(V, state)
@@ -679,7 +683,7 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     result.V = V
     result.contacts = guard.stats
     if release:
-        guard.stats["vertices_released"] = int(released.sum())
+        guard.stats["vertices_released"] = int(ever_released.sum())
     model.timings["contact_guard"] = [guard.stats["seconds"]]
     result.force_means = {k: float(np.linalg.norm(f, axis=1).mean()) for k, f in raw.items()}
     result.extras = extra

@@ -94,16 +94,20 @@ class TrackerSettings:
     # height, minimum IoU within 0.01; the ablation row "80 iterations" in BENCHMARKS.md) at
     # half the cost.
     # fresh_scale: F_s normalised afresh at every iteration (core.forces, "F_s afresh").
-    # collision_slide=1, collision_release="drift": the contact guard lets colliding vertices
-    # slide along what they touch and takes F_d from the vertices it held (core.deform,
-    # "Contact guard"). Over whole captures, against the guard without them (BENCHMARKS.md,
-    # "Whole-capture variants", row "contact guard without sliding or releasing"). In
-    # ad-hoc runs on kimono-full from the same frame-0 mesh, sliding alone gave 1.31 % worst
-    # drift and 0.926 minimum IoU, releasing alone 1.26 % and 0.921, both 1.23 % and 0.931,
-    # against 1.41 % and 0.912 without either.
+    # collision_slide=1, collision_release="drift+silhouette": the contact guard lets
+    # colliding vertices slide along what they touch, and the vertices its latest test held
+    # lose F_d and F_s until its next test (core.deform, "Contact guard"). Over whole
+    # captures against the guard without them: BENCHMARKS.md, "Whole-capture variants", row
+    # "contact guard without sliding or releasing". Ad-hoc runs from the same frame-0 meshes
+    # (worst-frame drift / minimum IoU, drift dead zone 2 unless said): kimono-full 1.41 % /
+    # 0.912 without either, 1.31 % / 0.926 sliding only, 1.23 % / 0.931 sliding and releasing
+    # F_d from every vertex held so far in the frame; with dead zone 3, releasing F_d and F_s
+    # that way 1.16 % / 0.948 but crossing-full 1.36 % (against 1.19 % with F_d alone),
+    # released until the next test only (the default) 1.16 % / 0.949 and crossing-full
+    # 1.25 % / 0.963.
     integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(
         max_iterations=40, tol=0.03, fresh_scale="silhouette", collision_slide=1,
-        collision_release="drift"))
+        collision_release="drift+silhouette"))
     # The intra-frame deformation of frame 0 stops by the energy rule (core.deform: mean E_e
     # without a new low by 0.5 % for 4 iterations; it returns the best iterate), within 60.
     # The displacement rule was never met within 150 on the small captures; the sample's
@@ -133,12 +137,16 @@ class TrackerSettings:
     photometric_smoothing: int = 2       # 1-ring averaging passes on F_e (core.deform.ForceModel)
     # Mean edge lengths around a flow line's end where F_d is zero (core.forces.drift). The
     # geometric motion flow is uncertain along the surface by about half the motion; with no
-    # dead zone its error is what the mesh drifts by. 2 edge lengths let F_e place vertices
+    # dead zone its error is what the mesh drifts by. 3 edge lengths let F_e place vertices
     # within that uncertainty while F_d still guides motions larger than that. Measured in
-    # BENCHMARKS.md (ablation rows "drift dead zone 0" and "drift dead zone 1"); on the small
-    # sample, 0.5, 1, 2 and 3 edge lengths left 1.76, 0.97, 0.84 and 0.84 % of the height of
-    # mean drift at the last frame.
-    drift_dead_zone: float = 2.0
+    # BENCHMARKS.md (ablation rows "drift dead zone 0" and "drift dead zone 1", over the first
+    # five frames; whole-capture variant "drift dead zone 2"). On the small sample, 0.5, 1, 2
+    # and 3 edge lengths left 1.76, 0.97, 0.84 and 0.84 % of the height of mean drift at the
+    # last frame. Over whole captures, ad-hoc runs from the same frame-0 meshes with the
+    # contact guard's sliding and releasing on: 2, 3 and 4 edge lengths gave 1.35, 1.19 and
+    # 1.17 % worst-frame drift on crossing-full (its uniform legs slide along the flow's
+    # error), 1.23, 1.25 and 1.27 % on kimono-full, 0.77 % each on the sample.
+    drift_dead_zone: float = 3.0
     # Motion-flow support (core.motion_flow, "Support"): vertices of the mesh at t farther than
     # this many voxels of the flow hull from the visual hull of t lie in its concavities and
     # have no match on the hull of t+1; their own matches are ignored and they move with their

@@ -318,7 +318,8 @@ def test_set_reaches_any_tracker_setting():
     assert s.integrator.fresh_scale == "" and s.initial_integrator.energy_patience == 6
     assert s.integrator.max_iterations == 12                      # --set is applied last
     assert s.integrator.tol == 0.03                               # the rest keeps its defaults
-    assert s.integrator.collision_slide == 1 and s.integrator.collision_release == "drift"
+    assert s.integrator.collision_slide == 1
+    assert s.integrator.released_forces() == ("drift", "silhouette")
     s = core_cli.settings_from_args(p.parse_args(
         ["track", "--capture", "c", "--out", "t.npz", "--set", "integrator.collision_release=",
          "--set", "integrator.collision_slide=0"]))

@@ -122,9 +122,9 @@ def test_sliding_keeps_the_motion_along_the_contact():
 
 
 def test_the_guard_s_held_vertices_lose_the_released_force():
-    """collision_release='drift': from the first check that holds a vertex on, F_d is zero
-    there for the rest of the deformation (the force hook sees the raw forces); without it
-    F_d keeps pushing every vertex."""
+    """collision_release='drift': F_d is zero at the vertices the latest check held, until
+    the next check (the force hook sees the raw forces); without it F_d keeps pushing every
+    vertex."""
     V, F, half = two_spheres()
     model = PushTogether(V, F, half)
     base = dict(max_iterations=12, tol=0.0, fold_angle=180.0, divergence_travel=10.0,
@@ -144,8 +144,9 @@ def test_the_guard_s_held_vertices_lose_the_released_force():
             assert zero_rows == [0] * 12
         else:
             assert zero_rows[:5] == [0] * 5               # before the first check (iteration 5)
-            assert 0 < zero_rows[5] <= zero_rows[-1] < len(V)
-            assert zero_rows[-1] <= res.contacts["vertices_released"]
+            assert 0 < zero_rows[5] < len(V)
+            assert len(set(zero_rows[5:10])) == 1         # the same vertices until the next check
+            assert max(zero_rows) <= res.contacts["vertices_released"]
 
 
 def test_collision_release_names_forces():

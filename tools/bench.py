@@ -560,6 +560,7 @@ CAPTURE_VARIANTS = {
     "flow damping 0.5": ["flow_damping=0.5"],
     "contact guard without sliding or releasing": ["integrator.collision_slide=0",
                                                    "integrator.collision_release="],
+    "drift dead zone 2": ["drift_dead_zone=2"],
 }
 
 
