@@ -352,9 +352,9 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
         tangential motion) the increment in it shrinks to 0 instead of blowing up. Larger
         values trade recovered tangential motion for less guessing along weakly constrained
         directions (a limb's axis): on the bumpy ellipsoid of tests/test_motion_flow.py, 0.5
-        recovers clearly less of a 6-degree rotation than 0.05 (asserted there). The tracker's
-        ``flow_damping``; BENCHMARKS.md tracks whole captures with 0.5 ("Whole-capture
-        variants").
+        recovers clearly less of a 6-degree rotation than 0.05 (asserted there). The tracker
+        passes its ``flow_damping``, 0.5, which tracked the benchmarked captures better
+        (BENCHMARKS.md, "Whole-capture variants").
     smooth_k : int
         Neighbours per point of the kNN smoothing graphs (default 8).
     spacing : float, optional

@@ -168,8 +168,15 @@ class TrackerSettings:
     # kimono, worse on the sample and crossing, hence off by default.
     warm_start: str = "none"
     # Levenberg-Marquardt damping of the motion flow's coarse rigid solves
-    # (core.motion_flow.motion_flow ``damping``; its docstring says what larger values trade).
-    flow_damping: float = 0.05
+    # (core.motion_flow.motion_flow ``damping``; its docstring says what larger values trade:
+    # 0.5 recovers less of a known rotation than the function's default 0.05). The tracker
+    # uses 0.5: less guessing along weakly constrained directions (a limb's axis) tracked
+    # every benchmarked capture better over its whole length, in two sessions' whole-capture
+    # variants (BENCHMARKS.md, "Whole-capture variants", row "flow damping 0.05"). At commit
+    # c88da97, with 0.05 the default: sample 0.78 -> 0.77 % worst-frame drift, kimono-full
+    # 1.16 % / 0.9486 minimum IoU -> 1.15 % / 0.9631, crossing-full 1.25 % / 0.9629 -> 1.21 % /
+    # 0.9664, legs apart at 6 of 6 fused frames either way.
+    flow_damping: float = 0.5
 
     def __post_init__(self):
         if self.warm_start not in WARM_STARTS:

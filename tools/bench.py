@@ -557,7 +557,7 @@ def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print
 CAPTURE_VARIANTS = {
     "warm start from the flow": ["warm_start=flow"],
     "warm start from the flow, 25 iterations": ["warm_start=flow", "integrator.max_iterations=25"],
-    "flow damping 0.5": ["flow_damping=0.5"],
+    "flow damping 0.05": ["flow_damping=0.05"],
     "contact guard without sliding or releasing": ["integrator.collision_slide=0",
                                                    "integrator.collision_release="],
     "drift dead zone 2": ["drift_dead_zone=2"],
@@ -1326,7 +1326,7 @@ _COMMIT = _git_commit()
 
 def _sections_total(results: dict) -> str:
     secs = [("capture " + k, c) for k, c in results.get("captures", {}).items()]
-    secs += [(k, results[k]) for k in ("ablations", "issue3", "speed") if results.get(k)]
+    secs += [(k, results[k]) for k in ("ablations", "variants", "issue3", "speed") if results.get(k)]
     parts = [f"{n} {_num((c.get('run') or {}).get('seconds', c.get('seconds')), '{:.0f}')} s" for n, c in secs]
     tot = sum(float((c.get("run") or {}).get("seconds", c.get("seconds", 0.0)) or 0.0) for _, c in secs
               if np.isfinite(float((c.get("run") or {}).get("seconds", c.get("seconds", 0.0)) or 0.0)))
