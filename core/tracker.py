@@ -99,9 +99,10 @@ class TrackerSettings:
     # lose F_d and F_s until its next test (core.deform, "Contact guard"). Over whole
     # captures against the guard without them: BENCHMARKS.md, "Whole-capture variants", row
     # "contact guard without sliding or releasing". Ad-hoc runs from the same frame-0 meshes
-    # (worst-frame drift / minimum IoU, drift dead zone 2 unless said): kimono-full 1.41 % /
-    # 0.912 without either, 1.31 % / 0.926 sliding only, 1.23 % / 0.931 sliding and releasing
-    # F_d from every vertex held so far in the frame; with dead zone 3, releasing F_d and F_s
+    # (worst-frame drift / minimum IoU; flow damping 0.05 then, drift dead zone 2 unless
+    # said): kimono-full 1.41 % / 0.912 without either, 1.31 % / 0.926 sliding only,
+    # 1.23 % / 0.931 sliding and releasing F_d from every vertex held so far in the frame;
+    # with dead zone 3, releasing F_d and F_s
     # that way 1.16 % / 0.948 but crossing-full 1.36 % (against 1.19 % with F_d alone),
     # released until the next test only (the default) 1.16 % / 0.949 and crossing-full
     # 1.25 % / 0.963.
@@ -143,7 +144,8 @@ class TrackerSettings:
     # five frames; whole-capture variant "drift dead zone 2"). On the small sample, 0.5, 1, 2
     # and 3 edge lengths left 1.76, 0.97, 0.84 and 0.84 % of the height of mean drift at the
     # last frame. Over whole captures, ad-hoc runs from the same frame-0 meshes with the
-    # contact guard's sliding and releasing on: 2, 3 and 4 edge lengths gave 1.35, 1.19 and
+    # contact guard's sliding and releasing F_d on (flow damping 0.05 then): 2, 3 and 4 edge
+    # lengths gave 1.35, 1.19 and
     # 1.17 % worst-frame drift on crossing-full (its uniform legs slide along the flow's
     # error), 1.23, 1.25 and 1.27 % on kimono-full, 0.77 % each on the sample.
     drift_dead_zone: float = 3.0
