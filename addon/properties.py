@@ -170,8 +170,8 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
     warm_start: BoolProperty(
         name="Start From Motion Flow",
         description="Start each frame's deformation at the motion flow's prediction instead of "
-                    "the previous frame's mesh: follows textured costumes more closely, but "
-                    "untextured limbs keep the flow's errors along their surface",
+                    "the previous frame's mesh: it can help where a costume lags behind the "
+                    "motion, but untextured limbs keep the flow's errors along their surface",
         default=False)
     texture_propagation: BoolProperty(
         name="Texture Leadership",

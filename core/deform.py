@@ -531,8 +531,8 @@ def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None):
 
     The fold guard and the contact guard of the module docstring treat the whole move as one
     step: vertices of faces that would flip stay at ``V``, and those of intersecting faces
-    back off towards ``V`` by halves (then all the way), so the result is free of
-    intersecting face pairs whenever ``V`` is. Used to start a frame's deformation from a
+    slide along the contact (``collision_slide`` rounds) and back off towards ``V`` by halves
+    (then all the way), so the result is free of intersecting face pairs whenever ``V`` is. Used to start a frame's deformation from a
     prediction (:class:`core.tracker.TrackerSettings` ``warm_start``).
 
     Returns

@@ -102,10 +102,9 @@ class TrackerSettings:
     # (worst-frame drift / minimum IoU; flow damping 0.05 then, drift dead zone 2 unless
     # said): kimono-full 1.41 % / 0.912 without either, 1.31 % / 0.926 sliding only,
     # 1.23 % / 0.931 sliding and releasing F_d from every vertex held so far in the frame;
-    # with dead zone 3, releasing F_d and F_s
-    # that way 1.16 % / 0.948 but crossing-full 1.36 % (against 1.19 % with F_d alone),
-    # released until the next test only (the default) 1.16 % / 0.949 and crossing-full
-    # 1.25 % / 0.963.
+    # with dead zone 3, releasing F_d and F_s that way 1.16 % / 0.948 but crossing-full
+    # 1.36 % (against 1.19 % with F_d alone), released until the next test only (the
+    # default) 1.16 % / 0.949 and crossing-full 1.25 % / 0.963.
     integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(
         max_iterations=40, tol=0.03, fresh_scale="silhouette", collision_slide=1,
         collision_release="drift+silhouette"))
@@ -145,9 +144,9 @@ class TrackerSettings:
     # and 3 edge lengths left 1.76, 0.97, 0.84 and 0.84 % of the height of mean drift at the
     # last frame. Over whole captures, ad-hoc runs from the same frame-0 meshes with the
     # contact guard's sliding and releasing F_d on (flow damping 0.05 then): 2, 3 and 4 edge
-    # lengths gave 1.35, 1.19 and
-    # 1.17 % worst-frame drift on crossing-full (its uniform legs slide along the flow's
-    # error), 1.23, 1.25 and 1.27 % on kimono-full, 0.77 % each on the sample.
+    # lengths gave 1.35, 1.19 and 1.17 % worst-frame drift on crossing-full (its uniform legs
+    # slide along the flow's error), 1.23, 1.25 and 1.27 % on kimono-full, 0.77 % each on the
+    # sample.
     drift_dead_zone: float = 3.0
     # Motion-flow support (core.motion_flow, "Support"): vertices of the mesh at t farther than
     # this many voxels of the flow hull from the visual hull of t lie in its concavities and
@@ -166,8 +165,8 @@ class TrackerSettings:
     # photometric force, and where it cannot place a vertex the mesh lags (kimono's sleeves
     # and skin); from the flow, the mesh keeps whatever the flow got wrong along the surface
     # where no texture can correct it (crossing's uniform legs slide along their axes).
-    # Measured over whole captures in BENCHMARKS.md ("Whole-capture variants"): better on
-    # kimono, worse on the sample and crossing, hence off by default.
+    # Measured over whole captures in BENCHMARKS.md ("Whole-capture variants"): about the
+    # same as the defaults on kimono, worse on the sample and crossing, hence off by default.
     warm_start: str = "none"
     # Levenberg-Marquardt damping of the motion flow's coarse rigid solves
     # (core.motion_flow.motion_flow ``damping``; its docstring says what larger values trade:
