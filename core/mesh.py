@@ -539,7 +539,11 @@ def _tri_tri_intersect(A, B):
     dB = np.einsum("ij,ikj->ik", nA, B - A[:, :1])      # B's vertices vs A's plane
     nB = np.cross(B[:, 1] - B[:, 0], B[:, 2] - B[:, 0])
     dA = np.einsum("ij,ikj->ik", nB, A - B[:, :1])
-    cand = ~(np.all(dB > 0, 1) | np.all(dB < 0, 1) | np.all(dA > 0, 1) | np.all(dA < 0, 1))
+    def same_side(d):          # all three corners strictly on one side of the plane
+        p, n = d > 0, d < 0
+        return (p[:, 0] & p[:, 1] & p[:, 2]) | (n[:, 0] & n[:, 1] & n[:, 2])
+
+    cand = ~(same_side(dB) | same_side(dA))
     hit = np.zeros(len(A), dtype=bool)
     idx = np.flatnonzero(cand)
     if idx.size == 0:
@@ -585,7 +589,10 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
     if len(F) < 2:
         return np.zeros((0, 2), dtype=np.int64)
     T = V[F]                                        # (m, 3, 3)
-    lo, hi = T.min(axis=1), T.max(axis=1)
+    # (element-wise over the three corners: numpy's reduction over a middle axis of length 3
+    # is several times slower)
+    lo = np.minimum(np.minimum(T[:, 0], T[:, 1]), T[:, 2])
+    hi = np.maximum(np.maximum(T[:, 0], T[:, 1]), T[:, 2])
     if cell_size is None:
         ext = (hi - lo).max(axis=1)
         cell_size = float(np.median(ext)) if np.median(ext) > 0 else float(ext.max() or 1.0)
@@ -609,14 +616,29 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
     # a bit per axis and entry ("the face starts in this cell"), or-ed over the pair.
     start = ((cx == ilo[tri, 0]).astype(np.uint8) | ((cy == ilo[tri, 1]).astype(np.uint8) << 1)
              | ((cz == ilo[tri, 2]).astype(np.uint8) << 2))
+    if active is not None:
+        # only the cells an active face covers can hold a pair to test: the others' entries
+        # are dropped before pairing (the grid is the full test's, so the pairs found are
+        # exactly those of the full test that involve an active face)
+        act = np.asarray(active, bool)
+        if len(act) != len(F):
+            raise MeshError(f"active has {len(act)} entries for {len(F)} faces")
+        n_cells = int(dims.prod())
+        if n_cells <= 64 * len(cell) + 1_000_000:
+            hot = np.zeros(n_cells, bool)
+            hot[cell[act[tri]]] = True
+            keep = hot[cell]
+        else:                                        # a sparse grid: look the cells up by sorting
+            keep = np.isin(cell, cell[act[tri]])
+        cell, tri, start = cell[keep], tri[keep], start[keep]
     i, j, si, sj = _pairs_in_cells(cell, tri, start)
     home = (si | sj) == 7
     if active is not None:
-        act = np.asarray(active, bool)
         home &= act[i] | act[j]
     i, j = i[home], j[home]
     # then drop pairs whose boxes do not overlap in world units
-    overlap = np.all(np.maximum(lo[i], lo[j]) <= np.minimum(hi[i], hi[j]), axis=1)
+    ok = np.maximum(lo[i], lo[j]) <= np.minimum(hi[i], hi[j])
+    overlap = ok[:, 0] & ok[:, 1] & ok[:, 2]
     i, j = i[overlap], j[overlap]
     # exclude pairs that share a vertex
     Fi, Fj = F[i], F[j]

@@ -144,6 +144,22 @@ def test_self_intersections_known_cases():
     assert M.self_intersections(V3, F2) == 0
 
 
+def test_intersecting_pairs_with_active_faces_is_the_full_test_restricted_to_them():
+    V, F = M.icosphere(3)
+    rng = np.random.default_rng(3)
+    V2 = np.vstack([V, V * 0.9 + [1.2, 0.1, 0.0], V * 1.1 + [0.3, 1.4, 0.2]])
+    F2 = np.vstack([F, F + len(V), F + 2 * len(V)])
+    V2 = V2 + rng.normal(0, 0.01, V2.shape)
+    full = {tuple(p) for p in M.intersecting_pairs(V2, F2)}
+    assert len(full) > 50
+    for frac in (0.0, 0.02, 0.3, 1.0):
+        act = rng.random(len(F2)) < frac
+        got = {tuple(p) for p in M.intersecting_pairs(V2, F2, active=act)}
+        assert got == {p for p in full if act[p[0]] or act[p[1]]}, frac
+    with pytest.raises(M.MeshError, match="active has 3 entries"):
+        M.intersecting_pairs(V2, F2, active=np.ones(3, bool))
+
+
 def test_self_intersections_hand_made():
     # two triangles crossing like links of a chain -> exactly one pair
     V = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0],
