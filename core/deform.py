@@ -405,23 +405,29 @@ class DeformResult:
     best_iteration: int | None = None                     # the iterate returned (energy rule)
 
 
-def _undo_folds(V, Vn, u, F, cos_max, passes):
-    """Undo the step of the vertices of faces whose normal turned by more than the fold angle."""
-    def normals(X):
-        n = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+def _unit_face_normals(X, F):
+    n = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
-    n0 = normals(V)
-    for _ in range(max(1, int(passes))):
-        bad = np.einsum("ij,ij->i", normals(Vn), n0) < cos_max
+
+def _undo_folds(V, Vn, u, F, cos_max, passes, n0=None):
+    """Undo the step of the vertices of faces whose normal turned by more than the fold angle.
+
+    ``n0``: the unit face normals at ``V`` when known. Returns ``(Vn, u, normals)`` with the
+    unit face normals of the returned ``Vn`` when the first pass found no fold (else None)."""
+    if n0 is None:
+        n0 = _unit_face_normals(V, F)
+    for k in range(max(1, int(passes))):
+        nn = _unit_face_normals(Vn, F)
+        bad = np.einsum("ij,ij->i", nn, n0) < cos_max
         if not bad.any():
-            break
+            return Vn, u, (nn if k == 0 else None)
         idx = np.unique(F[bad])
         Vn = Vn.copy()
         Vn[idx] = V[idx]
         u = u.copy()
         u[idx] = 0.0
-    return Vn, u
+    return Vn, u, None
 
 
 _HALVINGS = 4       # rounds of the contact guard that back off by halves before the old rule
@@ -469,7 +475,7 @@ class _ContactGuard:
                 self.stats["intersecting_pairs_found"] += int(len(P))
             if k < slide:
                 V_next, u = self._slide(V, u, P)
-                moved = np.any(V_next[self.F] != V[self.F], axis=(1, 2))
+                moved = self._moved_faces(V, V_next)
                 moved[P.ravel()] = True        # a pair the slide left as it was is still there
                 V = V_in = V_next
                 continue
@@ -490,7 +496,7 @@ class _ContactGuard:
                 frac[grow] = frac[grow] * back if gentle else 0.0
                 frac[frac <= back ** _HALVINGS] = 0.0
             V_next = np.where((frac == 1.0)[:, None], V_in, self.clean + frac[:, None] * (V_in - self.clean))
-            moved = np.any(V_next[self.F] != V[self.F], axis=(1, 2))
+            moved = self._moved_faces(V, V_next)
             V = V_next
             u = np.where(held[:, None], 0.0, u)
         self.last_held = held
@@ -499,6 +505,12 @@ class _ContactGuard:
         self.clean = V.copy()
         self.stats["seconds"] += time.perf_counter() - t0
         return V, u
+
+    def _moved_faces(self, V, V_next):
+        """(m,) bool: faces with a vertex that is not where it was."""
+        ch = np.any(V_next != V, axis=1)
+        F = self.F
+        return ch[F[:, 0]] | ch[F[:, 1]] | ch[F[:, 2]]
 
     def _slide(self, V, u, P):
         """Take out of each colliding vertex's motion since ``clean`` the part that goes
@@ -548,7 +560,7 @@ def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None):
     Vn = target.copy()
     u = Vn - V
     if s.fold_angle < 180.0:
-        Vn, u = _undo_folds(V, Vn, u, F, np.cos(np.radians(s.fold_angle)), s.fold_passes)
+        Vn, u, _ = _undo_folds(V, Vn, u, F, np.cos(np.radians(s.fold_angle)), s.fold_passes)
     if s.collision_every > 0:
         guard = _ContactGuard(V, F, s)
         Vn, u = guard(Vn, u)
@@ -609,6 +621,7 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     ever_released = released.copy()
     raw, extra = {}, {}
     best_E, best_V, since_best = np.inf, None, 0
+    fold_normals = None        # (positions, their unit face normals) from the fold guard
     for it in range(int(s.max_iterations)):
         if it and s.collision_every > 0 and it % s.collision_every == 0:
             V, u = guard(V, u)
@@ -653,7 +666,12 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
         u[over] *= (cap / mag[over])[:, None]
         Vn = V + u
         if s.fold_angle < 180.0:
-            Vn, u = _undo_folds(V, Vn, u, model.F, np.cos(np.radians(s.fold_angle)), s.fold_passes)
+            # the face normals of V are those of the last iteration's result when nothing
+            # (the contact guard, the energy rule) has moved it since
+            n0 = fold_normals[1] if fold_normals is not None and fold_normals[0] is V else None
+            Vn, u, nn = _undo_folds(V, Vn, u, model.F, np.cos(np.radians(s.fold_angle)),
+                                    s.fold_passes, n0)
+            fold_normals = (Vn, nn) if nn is not None else None
         # divergence checks
         if not np.all(np.isfinite(Vn)):
             raise DivergenceError(it, "non-finite vertex positions", V)
