@@ -62,6 +62,7 @@ Choices (the paper leaves them open):
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -132,11 +133,27 @@ def tangent_frames(normals):
 
 def patch_offsets(size: int = 3):
     """Grid coordinates (size^2, 2) in units of the spacing, centred on 0."""
+    return _patch_offsets(int(size)).copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _patch_offsets(size: int):
     if size < 1:
         raise ForceInputError(f"patch size must be >= 1, got {size}")
     g = np.arange(size) - (size - 1) / 2.0
     a, b = np.meshgrid(g, g, indexing="ij")
-    return np.stack([a.ravel(), b.ravel()], axis=1)
+    out = np.stack([a.ravel(), b.ravel()], axis=1)
+    out.flags.writeable = False
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _patch_mean_matrix(s: int):
+    """(9 s, 9) float32: the per-channel mean over the ``s`` samples of a (k, s, 9) patch of
+    values and derivatives, as one matrix product."""
+    out = np.tile(np.eye(9, dtype=np.float32) / np.float32(s), (s, 1))
+    out.flags.writeable = False
+    return out
 
 
 def _distort(x, y, d):
@@ -371,7 +388,7 @@ def _patch_values_and_jacobian(V, frames, view: View, idx, spacing, size, normal
     cam = view.camera
     q = np.asarray(V, np.float64)[idx]
     t1, t2 = frames[0][idx], frames[1][idx]      # tangent frames of all vertices, made once
-    g = (patch_offsets(size) * float(spacing)).astype(np.float32)     # (s, 2)
+    g = (_patch_offsets(size) * float(spacing)).astype(np.float32)    # (s, 2)
     uv0, J = projection_jacobian(cam, q)                              # (k, 2), (k, 2, 3)
     Jt1 = np.einsum("kab,kb->ak", J, t1).astype(np.float32)          # (2, k)
     Jt2 = np.einsum("kab,kb->ak", J, t2).astype(np.float32)
@@ -391,8 +408,7 @@ def _patch_values_and_jacobian(V, frames, view: View, idx, spacing, size, normal
     val = _remap(img, u.ravel(), v.ravel()).reshape(k, s, 9)
     if normalize == "zncc":
         # centre values and derivatives over the patch (the mean as one BLAS product)
-        avg = np.tile(np.eye(9, dtype=np.float32) / np.float32(s), (s, 1))     # (s 9, 9)
-        val -= (val.reshape(k, s * 9) @ avg)[:, None, :]
+        val -= (val.reshape(k, s * 9) @ _patch_mean_matrix(s))[:, None, :]
     c = val[..., :3]                                                  # (k, s, 3)
     contrast = np.sqrt(np.einsum("ksc,ksc->k", c, c) / np.float32(3 * s))   # (k,)
     ok &= contrast >= np.float32(MIN_CONTRAST)
@@ -449,14 +465,20 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
                                                          normalize)
         if not ok.all():
             idx, p, dc, dr, r, J = idx[ok], p[ok], dc[ok], dr[ok], r[ok], J[ok]
-        return idx, p, dc, dr, r, J
+        return idx, p, dc, dr, r, J, p.astype(np.float64), np.einsum("ij,ij->i", p, p, dtype=np.float64)
 
-    # cameras in parallel, summed in camera order (the result does not depend on the threads)
+    def one_gradient(kept_view):
+        idx, p, dc, dr, r, J = kept_view[:6]
+        gu = _contract(p - pbar[idx], p, dc, dr, r).astype(np.float64)   # (k, 2)
+        return idx, gu[:, 0, None] * J[:, 0] + gu[:, 1, None] * J[:, 1]
+
+    # cameras in parallel (sampling, then each camera's gradient terms), summed in camera
+    # order: the result does not depend on the threads
     kept = [k for k in map_threads(one_view, range(len(views))) if k is not None]
-    for idx, p, dc, dr, r, J in kept:
+    for idx, _, _, _, _, _, p64, pp in kept:
         count[idx] += 1
-        S[idx] += p
-        Q[idx] += np.einsum("ij,ij->i", p, p, dtype=np.float64)
+        S[idx] += p64
+        Q[idx] += pp
     E = TextureStats(count, S, Q).energy(reference)
     N, St = count, S
     if reference is not None:
@@ -464,9 +486,8 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     with np.errstate(invalid="ignore", divide="ignore"):
         pbar = (St / N[:, None]).astype(np.float32)
     grad = np.zeros((n, 3))
-    for idx, p, dc, dr, r, J in kept:
-        gu = _contract(p - pbar[idx], p, dc, dr, r).astype(np.float64)   # (k, 2)
-        grad[idx] += gu[:, 0, None] * J[:, 0] + gu[:, 1, None] * J[:, 1]
+    for idx, g in map_threads(one_gradient, kept):
+        grad[idx] += g
     with np.errstate(invalid="ignore", divide="ignore"):
         grad *= (2.0 / N)[:, None]
     grad[~(N >= 2)] = 0.0
