@@ -15,8 +15,9 @@ does nothing.
 from __future__ import annotations
 
 import contextlib
+import threading
 
-__all__ = ["blas_threads", "map_threads", "worker_count"]
+__all__ = ["blas_threads", "map_threads", "run_beside", "worker_count", "Prefetch"]
 
 #: BLAS threads used inside core's hot loops (see the module docstring).
 DEFAULT_BLAS_THREADS = 1
@@ -60,11 +61,16 @@ _POOL = None
 _POOL_SIZE = 0
 
 
+_LOCAL = threading.local()     # .inline: this thread runs run_beside's foreground
+
+
 def worker_count() -> int:
     """Threads :func:`map_threads` uses: the ``EMC_THREADS`` environment variable, else the
-    number of CPUs (at most 8)."""
+    number of CPUs (at most 8); 1 on the thread running :func:`run_beside`'s foreground."""
     import os
 
+    if getattr(_LOCAL, "inline", False):
+        return 1
     env = os.environ.get("EMC_THREADS", "").strip()
     if env:
         try:
@@ -95,3 +101,109 @@ def map_threads(fn, items) -> list:
         _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="emc-core")
         _POOL_SIZE = n
     return list(_POOL.map(fn, items))
+
+
+_BESIDE = None
+
+
+def run_beside(background, foreground):
+    """``(background(), foreground())``, the first on a helper thread while the caller's
+    thread runs the second (one after the other with one worker, ``EMC_THREADS=1``). The
+    foreground runs single-threaded (:func:`worker_count` is 1 there); the background may
+    spread over the shared pool.
+
+    For two independent pieces of numpy / OpenCV work that each leave a core idle (the
+    deformation's photometric force, itself spread over the cameras by :func:`map_threads`,
+    beside the other forces). An exception from either is raised once both have finished,
+    the background's first.
+
+    Examples
+    --------
+    >>> run_beside(lambda: 1 + 1, lambda: "b")
+    (2, 'b')
+    """
+    global _BESIDE
+    if worker_count() <= 1 or threading.current_thread().name.startswith("emc-beside"):
+        return background(), foreground()      # (nested: the helper thread is busy with us)
+    if _BESIDE is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _BESIDE = ThreadPoolExecutor(max_workers=1, thread_name_prefix="emc-beside")
+    fut = _BESIDE.submit(background)
+    # the foreground keeps to this thread: its own map_threads calls would otherwise queue
+    # behind the background's on the shared pool and wait for them
+    _LOCAL.inline = True
+    try:
+        fg = foreground()
+    except BaseException:
+        fut.result()           # the background's own error first, else the foreground's
+        raise
+    finally:
+        _LOCAL.inline = False
+    return fut.result(), fg
+
+
+class Prefetch:
+    """``load(item)`` for each of ``items`` in order, one item ahead, on a background thread.
+
+    The tracker reads and prepares the next frame (images, masks, its visual hull) while the
+    current one deforms: that work is file decoding and OpenCV / numpy code that releases the
+    GIL, and the deformation leaves part of the machine's cores idle. :meth:`get` returns the
+    result for an item (waiting for it if needed; an exception raised by ``load`` is raised
+    there, for that item only) and starts loading the item after it. With one worker
+    (``EMC_THREADS=1``) nothing runs ahead: :meth:`get` calls ``load`` itself.
+
+    Use as a context manager; leaving it drops a pending load without waiting for it.
+
+    Examples
+    --------
+    >>> with Prefetch(lambda x: x * x, [1, 2, 3]) as ahead:
+    ...     [ahead.get(x) for x in (1, 2, 3)]
+    [1, 4, 9]
+    """
+
+    def __init__(self, load, items):
+        self._load = load
+        self._items = list(items)
+        self._pending = {}
+        self._pool = None
+        if worker_count() > 1 and self._items:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="emc-prefetch")
+
+    def _submit(self, item):
+        if self._pool is not None and item not in self._pending:
+            self._pending[item] = self._pool.submit(self._load, item)
+
+    def start(self):
+        """Begin loading the first item (before the caller's own work on something else)."""
+        if self._items:
+            self._submit(self._items[0])
+        return self
+
+    def get(self, item):
+        """The loaded ``item``; the next item of the sequence starts loading."""
+        fut = self._pending.pop(item, None)
+        try:
+            pos = self._items.index(item)
+        except ValueError:
+            pos = -1
+        if 0 <= pos < len(self._items) - 1:
+            self._submit(self._items[pos + 1])
+        return fut.result() if fut is not None else self._load(item)
+
+    def close(self):
+        if self._pool is not None:
+            for fut in self._pending.values():
+                fut.cancel()
+            self._pending.clear()
+            self._pool.shutdown(wait=False)
+            self._pool = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+        return False

@@ -58,7 +58,7 @@ from .mesh import vertex_normals
 from .metrics import self_intersection_count, silhouette_iou
 from .motion_flow import hull_support, motion_flow
 from .visibility import render_depths, visible_vertices
-from .threads import blas_threads, map_threads
+from .threads import Prefetch, blas_threads, map_threads, run_beside
 from .visual_hull import HullError, visual_hull_mesh
 
 __all__ = ["TrackerSettings", "FrameResult", "TrackError", "initial_state", "track_frame",
@@ -348,16 +348,18 @@ class _TextureLeader:
 
 
 def track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0: Springs,
-                cancel=None) -> FrameResult:
+                cancel=None, hull=None) -> FrameResult:
     """Steps 2 to 5 for one frame: deform the mesh of ``t`` (``state``) onto ``frame`` (t+1).
 
-    Runs with the BLAS libraries limited to one thread (:func:`core.threads.blas_threads`)."""
+    ``hull`` is :func:`flow_hull` of ``frame`` when it was carved already (else it is carved
+    here). Runs with the BLAS libraries limited to one thread
+    (:func:`core.threads.blas_threads`)."""
     with blas_threads():
-        return _track_frame(state, frame, settings, springs0, cancel)
+        return _track_frame(state, frame, settings, springs0, cancel, hull)
 
 
 def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0: Springs,
-                 cancel=None) -> FrameResult:
+                 cancel=None, hull=None) -> FrameResult:
     t0 = time.perf_counter()
     F = state.F
     w = settings.weights
@@ -370,44 +372,54 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     edges = mesh_edges(F)
     e = float(np.linalg.norm(V_t[edges[:, 1]] - V_t[edges[:, 0]], axis=1).mean())
 
-    # 2. motion vectors: F_d from the hull of t+1, F_n from Eq. (10)
-    flow, hull, support_info = None, None, None
-    if w.delta:
-        ts = time.perf_counter()
-        hull = flow_hull(frame, settings)
-        hull_t = state.hull
-        if settings.flow_support > 0 and hull_t is None and state.frame is not None:
-            hull_t = flow_hull(state.frame, settings)       # first tracked frame, or resumed
-        stages["visual_hull"] = time.perf_counter() - ts
-        ts = time.perf_counter()
-        support, support_info = flow_support(V_t, hull_t, state.frame, settings)
-        starts, ends, _ = motion_flow(V_t, hull[0], faces=F, support=support,
-                                      damping=settings.flow_damping)
-        stages["motion_flow"] = time.perf_counter() - ts
-        flow = (starts, ends)
+    def motion():
+        """Steps 2 and 3: the flow lines of F_d (None when it is off), the springs (stiffer in
+        the rigid clusters), the cluster count and the flow support's diagnostics."""
+        nonlocal hull
+        flow, support_info, springs, n_clusters = None, None, springs0, 0
+        if w.delta:
+            # 2. motion vectors: F_d from the hull of t+1 (F_n's Eq. (10) needs nothing here)
+            ts = time.perf_counter()
+            if hull is None:
+                hull = flow_hull(frame, settings)
+            hull_t = state.hull
+            if settings.flow_support > 0 and hull_t is None and state.frame is not None:
+                hull_t = flow_hull(state.frame, settings)       # first tracked frame, or resumed
+            stages["visual_hull"] = time.perf_counter() - ts
+            ts = time.perf_counter()
+            support, support_info = flow_support(V_t, hull_t, state.frame, settings)
+            starts, ends, _ = motion_flow(V_t, hull[0], faces=F, support=support,
+                                          damping=settings.flow_damping)
+            stages["motion_flow"] = time.perf_counter() - ts
+            flow = (starts, ends)
+        if settings.classify_motion and flow is not None:
+            # 3. classification by motion
+            ts = time.perf_counter()
+            labels = _cls.classify_motion(flow[0], flow[1])
+            n_clusters = int(labels.max() + 1) if labels.size and labels.max() >= 0 else 0
+            if n_clusters:
+                flow = (flow[0], _cls.rigidify(flow[0], flow[1], labels))
+                k = _cls.stiffen_springs(springs0.k, springs0.pairs, labels, settings.stiffen)
+                springs = Springs(springs0.pairs, springs0.rest, k, springs0.is_flex)
+            stages["classify"] = time.perf_counter() - ts
+        return flow, springs, n_clusters, support_info
 
-    # 3. classification by motion
-    springs = springs0
-    n_clusters = 0
-    if settings.classify_motion and flow is not None:
+    def textures():
+        """The C_v0 textures at t and the texture classification's leader (Eq. (13), (14))."""
         ts = time.perf_counter()
-        labels = _cls.classify_motion(flow[0], flow[1])
-        n_clusters = int(labels.max() + 1) if labels.size and labels.max() >= 0 else 0
-        if n_clusters:
-            flow = (flow[0], _cls.rigidify(flow[0], flow[1], labels))
-            k = _cls.stiffen_springs(springs0.k, springs0.pairs, labels, settings.stiffen)
-            springs = Springs(springs0.pairs, springs0.rest, k, springs0.is_flex)
-        stages["classify"] = time.perf_counter() - ts
+        reference, leader = None, None
+        if w.alpha and state.frame is not None:
+            vis_t = _visibility(V_t, F, state.frame, settings.visibility_scale)
+            reference = _pe.reference_textures(V_t, vertex_normals(V_t, F), state.frame.views,
+                                               vis_t, e)
+            if settings.texture_propagation:
+                leader = _TextureLeader(F, V_t, state.frame, vis_t, frame, settings, e)
+        stages["reference"] = time.perf_counter() - ts
+        return reference, leader
 
-    # C_v0 textures at t
-    ts = time.perf_counter()
-    reference, leader = None, None
-    if w.alpha and state.frame is not None:
-        vis_t = _visibility(V_t, F, state.frame, settings.visibility_scale)
-        reference = _pe.reference_textures(V_t, vertex_normals(V_t, F), state.frame.views, vis_t, e)
-        if settings.texture_propagation:
-            leader = _TextureLeader(F, V_t, state.frame, vis_t, frame, settings, e)
-    stages["reference"] = time.perf_counter() - ts
+    # steps 2-3 and the textures of t depend only on the mesh of t and the observations, not
+    # on each other: they run side by side (core.threads.run_beside; stage times overlap)
+    (flow, springs, n_clusters, support_info), (reference, leader) = run_beside(motion, textures)
 
     # 4. deform
     model = ForceModel(F, V_t, frame, w, springs=springs, reference=reference, flow=flow,
@@ -541,6 +553,12 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
     ------
     TrackError
         When a frame cannot be observed, its hull fails or its deformation diverges.
+
+    Notes
+    -----
+    The BLAS libraries are limited to one thread (:func:`core.threads.blas_threads`) from the
+    first frame until the generator finishes or is closed, between yields too. The next frame
+    is read on a background thread while the current one deforms.
     """
     settings = settings or TrackerSettings()
     frames = [int(f) for f in frames]
@@ -554,38 +572,55 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
         except ValueError as e:  # ObservationError, FootageError, SilhouetteError, ...
             raise TrackError(f"frame {number}: {e}", number) from e
 
-    if resume is None:
-        first = observe(frames[0])
-        V, F, d = initial_state(first, settings, template)
-        state = _State(F, V.copy(), V, V.copy(), first, frames[0])
-        yield FrameResult(frames[0], V, d, faces=F)
-        todo = frames[1:]
-    else:
-        F = np.asarray(resume["faces"], np.int32)
-        V = np.asarray(resume["V"], np.float64)
-        state = _State(F, np.asarray(resume["rest"], np.float64), V,
-                       np.asarray(resume["V_prev"], np.float64), None, int(resume["frame"]))
-        todo = [f for f in frames if f > int(resume["frame"])]
-        if todo:
+    todo = frames[1:] if resume is None else [f for f in frames if f > int(resume["frame"])]
+    # Each frame to track is read, and its flow hull carved, on a background thread while the
+    # frame before it deforms (core.threads.Prefetch; nothing runs ahead with EMC_THREADS=1).
+    # The BLAS limit is set for the whole run, before that thread starts: threadpoolctl scans
+    # the loaded libraries (dl_iterate_phdr, holding the loader's lock, calling back into
+    # Python), and an extension module imported on another thread at that moment (dlopen,
+    # holding the GIL) deadlocks both. The frames' own limits are then nested (no new scan).
+    with blas_threads(), Prefetch(lambda f: _prepare(observe, f, settings), todo) as ahead:
+        if resume is None:
+            first = observe(frames[0])
+            V, F, d = initial_state(first, settings, template)
+            state = _State(F, V.copy(), V, V.copy(), first, frames[0])
+            yield FrameResult(frames[0], V, d, faces=F)
+        else:
+            F = np.asarray(resume["faces"], np.int32)
+            V = np.asarray(resume["V"], np.float64)
+            state = _State(F, np.asarray(resume["rest"], np.float64), V,
+                           np.asarray(resume["V_prev"], np.float64), None, int(resume["frame"]))
+            if todo:
+                try:
+                    state.frame = get_frame(int(resume["frame"]))
+                except Exception as e:  # the frame of t is only needed for the C_v0 textures
+                    if log:
+                        log(f"frame {resume['frame']}: not re-read for resuming ({e}); "
+                            "its textures are skipped for the next frame")
+        springs0 = springs_for_mesh(state.rest, F)
+        for f in todo:
+            if cancel is not None and cancel.is_set():
+                return
+            frame, hull, read_seconds = ahead.get(f)
             try:
-                state.frame = get_frame(int(resume["frame"]))
-            except Exception as e:  # the frame of t is only needed for the C_v0 textures
-                if log:
-                    log(f"frame {resume['frame']}: not re-read for resuming ({e}); "
-                        "its textures are skipped for the next frame")
-    springs0 = springs_for_mesh(state.rest, F)
-    for f in todo:
-        if cancel is not None and cancel.is_set():
-            return
-        frame = observe(f)
-        try:
-            res = track_frame(state, frame, settings, springs0, cancel)
-        except DivergenceError as e:
-            raise TrackError(f"frame {f}: {e}", f) from e
-        if cancel is not None and cancel.is_set():
-            return
-        state = _State(F, state.rest, res.V, state.V, frame, f, res.flow_hull)
-        yield res
+                res = track_frame(state, frame, settings, springs0, cancel, hull=hull)
+            except DivergenceError as e:
+                raise TrackError(f"frame {f}: {e}", f) from e
+            res.diagnostics["read_ahead_seconds"] = read_seconds
+            if cancel is not None and cancel.is_set():
+                return
+            state = _State(F, state.rest, res.V, state.V, frame, f, res.flow_hull)
+            yield res
+
+
+def _prepare(observe, number: int, settings: TrackerSettings):
+    """What :func:`track` reads ahead: a frame to track, its flow hull (None when F_d is off)
+    and the seconds both took (on the background thread, beside the previous frame's
+    deformation; the diagnostics' ``read_ahead_seconds``)."""
+    t0 = time.perf_counter()
+    frame = observe(number)
+    hull = flow_hull(frame, settings) if settings.weights.delta else None
+    return frame, hull, time.perf_counter() - t0
 
 
 def _digest(*arrays) -> str:

@@ -99,3 +99,96 @@ def test_nested_blas_threads_keep_the_limit_until_the_outermost_ends():
             assert all(n == 1 for n in counts())
         assert all(n == 1 for n in counts()), "the inner block must not lift the outer limit"
     assert counts() == before
+
+
+def test_run_beside_runs_both_at_once_and_returns_in_order(monkeypatch):
+    monkeypatch.setenv("EMC_THREADS", "2")
+    barrier = threading.Barrier(2, timeout=10)      # only passes if both run at the same time
+    me = threading.get_ident()
+
+    def work(tag):
+        barrier.wait()
+        return tag, threading.get_ident() == me
+
+    assert threads.run_beside(lambda: work("bg"), lambda: work("fg")) == (("bg", False), ("fg", True))
+
+
+def test_run_beside_with_one_worker_runs_both_here(monkeypatch):
+    monkeypatch.setenv("EMC_THREADS", "1")
+    me = threading.get_ident()
+    here = lambda: threading.get_ident() == me  # noqa: E731
+    assert threads.run_beside(here, here) == (True, True)
+
+
+def test_run_beside_raises_the_background_error_after_both_finished(monkeypatch):
+    monkeypatch.setenv("EMC_THREADS", "2")
+    done = []
+
+    def bad():
+        raise ValueError("camera 3: bad")
+
+    def fg():
+        done.append("fg")
+        return 1
+
+    with pytest.raises(ValueError, match="camera 3"):
+        threads.run_beside(bad, fg)
+    assert done == ["fg"]
+
+    def fg_bad():
+        raise KeyError("fg")
+
+    with pytest.raises(KeyError):           # a foreground error alone is raised as it is
+        threads.run_beside(lambda: 1, fg_bad)
+
+
+def test_run_beside_nested_in_its_helper_does_not_deadlock(monkeypatch):
+    monkeypatch.setenv("EMC_THREADS", "2")
+    inner = lambda: threads.run_beside(lambda: "a", lambda: "b")  # noqa: E731
+    assert threads.run_beside(inner, lambda: "c") == (("a", "b"), "c")
+
+
+def test_prefetch_loads_the_next_item_while_the_caller_works(monkeypatch):
+    monkeypatch.setenv("EMC_THREADS", "2")
+    started = {i: threading.Event() for i in range(3)}
+    me = threading.get_ident()
+
+    def load(i):
+        started[i].set()
+        return i, threading.get_ident() == me
+
+    with threads.Prefetch(load, [0, 1, 2]) as ahead:
+        assert started[0].wait(10), "the first item starts loading on entry"
+        assert ahead.get(0) == (0, False)
+        assert started[1].wait(10), "getting item 0 starts item 1 before the caller asks for it"
+        assert not started[2].is_set()
+        assert ahead.get(1) == (1, False) and ahead.get(2) == (2, False)
+
+
+def test_prefetch_raises_a_load_error_for_its_item_only(monkeypatch):
+    monkeypatch.setenv("EMC_THREADS", "2")
+
+    def load(i):
+        if i == 1:
+            raise ValueError("frame 1: camera 'cam03' has no image")
+        return i
+
+    with threads.Prefetch(load, [0, 1, 2]) as ahead:
+        assert ahead.get(0) == 0
+        with pytest.raises(ValueError, match="frame 1: camera 'cam03'"):
+            ahead.get(1)
+        assert ahead.get(2) == 2
+
+
+def test_prefetch_with_one_worker_loads_on_demand_in_this_thread(monkeypatch):
+    monkeypatch.setenv("EMC_THREADS", "1")
+    me, calls = threading.get_ident(), []
+
+    def load(i):
+        calls.append((i, threading.get_ident() == me))
+        return i
+
+    with threads.Prefetch(load, [0, 1]) as ahead:
+        assert calls == []
+        assert ahead.get(1) == 1 and ahead.get(0) == 0
+    assert calls == [(1, True), (0, True)]

@@ -126,3 +126,17 @@ def test_warm_start_begins_the_frame_at_the_flow_prediction(capture):
 def test_an_unknown_warm_start_is_an_error_naming_the_choices():
     with pytest.raises(ValueError, match="none, flow"):
         tracker.TrackerSettings(warm_start="inertia")
+
+
+def test_tracking_does_not_depend_on_the_thread_count(capture, monkeypatch):
+    """Reading ahead (core.threads.Prefetch) and F_e beside the other forces
+    (core.threads.run_beside) change when work is done, never its result."""
+    loader = FrameLoader(capture)
+    runs = {}
+    for n in ("1", "2"):
+        monkeypatch.setenv("EMC_THREADS", n)
+        runs[n] = list(tracker.track(loader.frame, [0, 1, 2], _settings()))
+    for a, b in zip(runs["1"], runs["2"]):
+        assert np.array_equal(a.V, b.V), a.frame
+    assert "read_ahead_seconds" in runs["2"][2].diagnostics
+    assert runs["2"][2].diagnostics["read_ahead_seconds"] > 0
