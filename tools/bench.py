@@ -788,6 +788,8 @@ def speed_worker(folder, vertices: int, frames: int) -> dict:
             "seconds_per_frame": secs, "error": run["error"],
             "stage_seconds_median": {k: float(np.median([d["stage_seconds"].get(k, 0.0) for d in diags]))
                                      for k in keys},
+            "read_ahead_seconds_median": (float(np.median(ra)) if (ra := [
+                d["read_ahead_seconds"] for d in diags if "read_ahead_seconds" in d]) else None),
             "peak_memory_mb": peak_memory_mb()}
 
 
@@ -1074,7 +1076,17 @@ def build_report(results: dict) -> str:
                   "(< 4096 MiB).", "", "| stage | median s / frame |", "|---|---|"]
             L += [f"| {k} | {v:.3f} |" for k, v in sorted(r["stage_seconds_median"].items(), key=lambda kv: -kv[1])]
             L += [""]
+            if r.get("read_ahead_seconds_median") is not None:
+                L += [SPEED_OVERLAP_NOTE.format(r["read_ahead_seconds_median"]), ""]
     return "\n".join(L) + "\n"
+
+
+SPEED_OVERLAP_NOTE = (
+    "Stages overlap: *motion_flow* (with *classify*) runs beside *reference* "
+    "(`core.threads.run_beside`), and the stages inside *deform* are parts of it. Reading a frame "
+    "and carving its flow hull are done ahead, on a background thread while the frame before it "
+    "deforms (`core.threads.Prefetch`): {:.2f} s per frame (median), outside the frame's time "
+    "(*visual_hull* above is then only the hull of t, when it was not carved already).")
 
 
 def write_plots(results: dict, out_dir) -> list:
