@@ -414,14 +414,14 @@ def _undo_folds(V, Vn, u, F, cos_max, passes, n0=None):
     """Undo the step of the vertices of faces whose normal turned by more than the fold angle.
 
     ``n0``: the unit face normals at ``V`` when known. Returns ``(Vn, u, normals)`` with the
-    unit face normals of the returned ``Vn`` when the first pass found no fold (else None)."""
+    unit face normals of the returned ``Vn`` when a pass found no fold left (else None)."""
     if n0 is None:
         n0 = _unit_face_normals(V, F)
-    for k in range(max(1, int(passes))):
+    for _ in range(max(1, int(passes))):
         nn = _unit_face_normals(Vn, F)
         bad = np.einsum("ij,ij->i", nn, n0) < cos_max
         if not bad.any():
-            return Vn, u, (nn if k == 0 else None)
+            return Vn, u, nn
         idx = np.unique(F[bad])
         Vn = Vn.copy()
         Vn[idx] = V[idx]
