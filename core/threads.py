@@ -112,10 +112,11 @@ def run_beside(background, foreground):
     foreground runs single-threaded (:func:`worker_count` is 1 there); the background may
     spread over the shared pool.
 
-    For two independent pieces of numpy / OpenCV work that each leave a core idle (the
-    deformation's photometric force, itself spread over the cameras by :func:`map_threads`,
-    beside the other forces). An exception from either is raised once both have finished,
-    the background's first.
+    For two independent pieces of numpy / OpenCV work that each leave a core idle: the
+    tracker runs a frame's motion flow beside the sampling of the textures of t. (F_e, spread
+    over the cameras, beside the other forces was slower than one after the other: numpy's
+    many short operations then contend for the GIL; docs/method.md has the figures.) An
+    exception from either is raised once both have finished, the background's first.
 
     Examples
     --------
