@@ -245,6 +245,9 @@ def start_worker(fn, queue: FrameQueue, *args, **kwargs) -> Worker:
     -------
     Worker
     """
+    from ..core.threads import prepare_blas_control
+
+    prepare_blas_control()      # threadpoolctl's library scan here, never beside the worker
     cancel = threading.Event()
     thread = threading.Thread(target=_run, args=(fn, queue, cancel, args, kwargs),
                               name="emc-track-worker", daemon=True)

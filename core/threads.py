@@ -17,7 +17,8 @@ from __future__ import annotations
 import contextlib
 import threading
 
-__all__ = ["blas_threads", "map_threads", "run_beside", "worker_count", "Prefetch"]
+__all__ = ["blas_threads", "prepare_blas_control", "map_threads", "run_beside", "worker_count",
+           "Prefetch"]
 
 #: BLAS threads used inside core's hot loops (see the module docstring).
 DEFAULT_BLAS_THREADS = 1
@@ -31,7 +32,8 @@ def blas_threads(limit: int | None = DEFAULT_BLAS_THREADS):
     """Context manager limiting the BLAS thread pools to ``limit`` threads (None: no limit).
 
     Nested blocks with the same limit (a tracked frame, the deformation inside it) cost
-    nothing: only the outermost one asks threadpoolctl, which inspects every loaded library.
+    nothing: only the outermost one sets the limit. threadpoolctl's inspection of the loaded
+    libraries runs once per process (:func:`prepare_blas_control`).
 
     Examples
     --------
@@ -43,18 +45,48 @@ def blas_threads(limit: int | None = DEFAULT_BLAS_THREADS):
     if limit is None or (_LIMITED and _LIMITED[-1] == int(limit)):
         yield None
         return
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # optional: only a speed-up
+    controller = _blas_controller()
+    if controller is None:  # threadpoolctl is optional: only a speed-up
         yield None
         return
-    import scipy.linalg  # noqa: F401  (load scipy's own BLAS so that it is limited too)
-    with threadpool_limits(limits=int(limit), user_api="blas") as ctl:
+    with controller.limit(limits=int(limit), user_api="blas") as ctl:
         _LIMITED.append(int(limit))
         try:
             yield ctl
         finally:
             _LIMITED.pop()
+
+
+_CONTROLLER = None
+_CONTROLLER_LOCK = threading.Lock()
+
+
+def _blas_controller():
+    """threadpoolctl's controller of the loaded BLAS libraries (numpy's and scipy's), made on
+    first use and kept; None without threadpoolctl."""
+    global _CONTROLLER
+    with _CONTROLLER_LOCK:
+        if _CONTROLLER is None:
+            try:
+                from threadpoolctl import ThreadpoolController
+            except ImportError:
+                return None
+            import scipy.linalg  # noqa: F401  (load scipy's own BLAS so that it is limited too)
+            _CONTROLLER = ThreadpoolController()
+        return _CONTROLLER
+
+
+def prepare_blas_control() -> bool:
+    """Inspect the loaded BLAS libraries now, on this thread, once per process.
+
+    threadpoolctl finds the libraries with ``dl_iterate_phdr``, which holds the dynamic
+    loader's lock while it calls back into Python. If another thread imports an extension
+    module at that moment (``dlopen``, holding the GIL), both wait for ever. So the
+    inspection is done once and kept, and a host that starts core on a worker thread (the
+    Blender UI, :func:`addon.track_queue.start_worker`) calls this first, on its own thread,
+    while nothing else of core runs. Returns False when threadpoolctl is not installed.
+    """
+    return _blas_controller() is not None
 
 
 _POOL = None

@@ -575,10 +575,10 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
     todo = frames[1:] if resume is None else [f for f in frames if f > int(resume["frame"])]
     # Each frame to track is read, and its flow hull carved, on a background thread while the
     # frame before it deforms (core.threads.Prefetch; nothing runs ahead with EMC_THREADS=1).
-    # The BLAS limit is set for the whole run, before that thread starts: threadpoolctl scans
-    # the loaded libraries (dl_iterate_phdr, holding the loader's lock, calling back into
-    # Python), and an extension module imported on another thread at that moment (dlopen,
-    # holding the GIL) deadlocks both. The frames' own limits are then nested (no new scan).
+    # The BLAS limit is set for the whole run, before that thread starts: threadpoolctl's scan
+    # of the loaded libraries (once per process, core.threads.prepare_blas_control) must not
+    # meet an extension module imported on another thread, or both wait for ever (it hung
+    # the command line). The frames' own limits are then nested.
     with blas_threads(), Prefetch(lambda f: _prepare(observe, f, settings), todo) as ahead:
         if resume is None:
             first = observe(frames[0])

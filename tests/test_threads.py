@@ -192,3 +192,48 @@ def test_prefetch_with_one_worker_loads_on_demand_in_this_thread(monkeypatch):
         assert calls == []
         assert ahead.get(1) == 1 and ahead.get(0) == 0
     assert calls == [(1, True), (0, True)]
+
+
+def _count_scans(monkeypatch):
+    """Make threads' BLAS controller afresh and record the thread of every library scan."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    scans = []
+
+    class Counting(threadpoolctl.ThreadpoolController):
+        def __init__(self):
+            scans.append(threading.get_ident())
+            super().__init__()
+
+    monkeypatch.setattr(threadpoolctl, "ThreadpoolController", Counting)
+    monkeypatch.setattr(threads, "_CONTROLLER", None)
+    return scans
+
+
+def test_the_blas_libraries_are_scanned_once_per_process(monkeypatch):
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    fresh = threadpoolctl.ThreadpoolController        # the check's own scans are not counted
+    scans = _count_scans(monkeypatch)
+    for _ in range(3):
+        with threads.blas_threads(1):
+            inside = [i["num_threads"] for i in fresh().info() if i["user_api"] == "blas"]
+            assert inside and all(n == 1 for n in inside)
+    assert len(scans) == 1
+    assert threads.prepare_blas_control() is True and len(scans) == 1
+
+
+def test_the_blender_worker_is_started_after_the_scan_on_the_calling_thread(monkeypatch):
+    from elastic_mesh_capture.addon.track_queue import FrameQueue, start_worker
+
+    scans = _count_scans(monkeypatch)
+    seen = []
+
+    def producer(cancel):
+        seen.append(threading.get_ident())
+        with threads.blas_threads(1):
+            pass
+        return []
+
+    worker = start_worker(producer, FrameQueue())
+    worker.thread.join(10)
+    assert seen and seen[0] != threading.get_ident()
+    assert scans == [threading.get_ident()], "the scan ran on the caller's thread, once"
