@@ -129,7 +129,7 @@ from .forces.repulsive import repulsive_force, ring_neighbourhood
 from .forces.silhouette import silhouette_force
 from .forces.smoothness import Springs, scale_free_rest, smoothness_force, springs_for_mesh
 from .mesh import edges as mesh_edges
-from .mesh import vertex_normals
+from .mesh import face_normals, vertex_normals
 from .threads import blas_threads, map_threads
 
 __all__ = ["DivergenceError", "IntegratorSettings", "MeshState", "ForceModel", "DeformResult",
@@ -405,20 +405,15 @@ class DeformResult:
     best_iteration: int | None = None                     # the iterate returned (energy rule)
 
 
-def _unit_face_normals(X, F):
-    n = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-
-
 def _undo_folds(V, Vn, u, F, cos_max, passes, n0=None):
     """Undo the step of the vertices of faces whose normal turned by more than the fold angle.
 
     ``n0``: the unit face normals at ``V`` when known. Returns ``(Vn, u, normals)`` with the
     unit face normals of the returned ``Vn`` when a pass found no fold left (else None)."""
     if n0 is None:
-        n0 = _unit_face_normals(V, F)
+        n0 = face_normals(V, F)
     for _ in range(max(1, int(passes))):
-        nn = _unit_face_normals(Vn, F)
+        nn = face_normals(Vn, F)
         bad = np.einsum("ij,ij->i", nn, n0) < cos_max
         if not bad.any():
             return Vn, u, nn
@@ -516,8 +511,7 @@ class _ContactGuard:
         """Take out of each colliding vertex's motion since ``clean`` the part that goes
         through the faces it collides with; the part along them is kept."""
         C, F = self.clean, self.F
-        n = np.cross(C[F[:, 1]] - C[F[:, 0]], C[F[:, 2]] - C[F[:, 0]])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        n = face_normals(C, F)
         m = np.zeros_like(V)
         for a, b in ((P[:, 0], P[:, 1]), (P[:, 1], P[:, 0])):
             vs = F[a]                                          # (p, 3) vertices of one face
@@ -544,8 +538,9 @@ def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None):
     The fold guard and the contact guard of the module docstring treat the whole move as one
     step: vertices of faces that would flip stay at ``V``, and those of intersecting faces
     slide along the contact (``collision_slide`` rounds) and back off towards ``V`` by halves
-    (then all the way), so the result is free of intersecting face pairs whenever ``V`` is. Used to start a frame's deformation from a
-    prediction (:class:`core.tracker.TrackerSettings` ``warm_start``).
+    (then all the way), so the result is free of intersecting face pairs whenever ``V`` is.
+    Used to start a frame's deformation from a prediction
+    (:class:`core.tracker.TrackerSettings` ``warm_start``).
 
     Returns
     -------

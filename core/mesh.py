@@ -528,6 +528,13 @@ def _segments_hit_triangles(p, q, a, b, c):
     return cross & inside
 
 
+def _one_side(d):
+    """(p,) bool: the three signed distances of each row of ``d`` (p, 3) are all > 0 or all
+    < 0 (per column: numpy's reductions over a length-3 axis are several times slower)."""
+    p, n = d > 0, d < 0
+    return (p[:, 0] & p[:, 1] & p[:, 2]) | (n[:, 0] & n[:, 1] & n[:, 2])
+
+
 def _tri_tri_intersect(A, B):
     """Vectorised triangle-triangle test for (p, 3, 3) stacks A and B.
 
@@ -539,11 +546,7 @@ def _tri_tri_intersect(A, B):
     dB = np.einsum("ij,ikj->ik", nA, B - A[:, :1])      # B's vertices vs A's plane
     nB = np.cross(B[:, 1] - B[:, 0], B[:, 2] - B[:, 0])
     dA = np.einsum("ij,ikj->ik", nB, A - B[:, :1])
-    def same_side(d):          # all three corners strictly on one side of the plane
-        p, n = d > 0, d < 0
-        return (p[:, 0] & p[:, 1] & p[:, 2]) | (n[:, 0] & n[:, 1] & n[:, 2])
-
-    cand = ~(same_side(dB) | same_side(dA))
+    cand = ~(_one_side(dB) | _one_side(dA))
     hit = np.zeros(len(A), dtype=bool)
     idx = np.flatnonzero(cand)
     if idx.size == 0:
