@@ -37,7 +37,7 @@ from .visibility import render, render_depth
 
 __all__ = [
     "MetricsError", "closest_points_on_mesh", "point_mesh_distance", "sample_surface",
-    "surface_distance", "Binding", "bind_to_surface", "correspondence_drift",
+    "surface_distance", "Binding", "bind_to_surface", "correspondence_drift", "drift_components",
     "silhouette_coverage", "silhouette_iou", "silhouette_ious", "texture_error",
     "self_intersection_count", "topology_constant", "Stopwatch", "stage_timer",
     "peak_memory_mb",
@@ -511,6 +511,45 @@ def correspondence_drift(V_track_t, binding: Binding, V_gt_t, F_gt) -> np.ndarra
         raise MetricsError("binding refers to faces the ground-truth mesh does not have "
                            "(was it bound to another ground-truth topology?)")
     return np.linalg.norm(V_track_t - binding.points(V_gt_t, F_gt), axis=1)
+
+
+def drift_components(V_track_t, binding: Binding, V_gt_t, F_gt) -> tuple[np.ndarray, np.ndarray]:
+    """The drift of :func:`correspondence_drift` split across and along the surface.
+
+    The drift vector ``q_v - b_v`` (tracked vertex minus its bound ground-truth point) is
+    split on the unit normal of the bound face at frame ``t``: its component along the normal
+    is how far the vertex is off the surface there (at frame 0 this is all of the drift), the
+    rest is how far it has slid along the surface from the point it was tied to. The two
+    parts add in quadrature to the drift.
+
+    Parameters
+    ----------
+    V_track_t, binding, V_gt_t, F_gt
+        As :func:`correspondence_drift`.
+
+    Returns
+    -------
+    across : (n,) float64
+        ``|(q_v - b_v) . n|``, world units.
+    along : (n,) float64
+        The length of the rest, world units.
+    """
+    V_track_t = _as_V(V_track_t)
+    V_gt_t, F_gt = _check_mesh(V_gt_t, F_gt, "ground truth")
+    if len(V_track_t) != len(binding.face):
+        raise MetricsError(f"tracked mesh has {len(V_track_t)} vertices but the binding was made "
+                           f"for {len(binding.face)}")
+    d = V_track_t - binding.points(V_gt_t, F_gt)
+    tri = V_gt_t[F_gt[binding.face]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    ln = np.linalg.norm(n, axis=1)
+    if np.any(ln == 0):
+        raise MetricsError(f"{int(np.sum(ln == 0))} bound ground-truth faces are degenerate at "
+                           "this frame (no normal to split the drift on)")
+    n /= ln[:, None]
+    dn = np.einsum("ij,ij->i", d, n)
+    along = np.linalg.norm(d - dn[:, None] * n, axis=1)
+    return np.abs(dn), along
 
 
 # ============================================================================================

@@ -98,6 +98,26 @@ def test_report_holds_the_given_numbers():
     assert "| sleeve | 1.28 % | 3.67 % | 1.15 % | 38 % |" in md
 
 
+def test_drift_by_part_table_is_built_from_the_frames():
+    res = _results()
+    cap = next(iter(res["captures"].values()))
+    tr = cap["methods"]["tracker"]["frames"]
+    body = [0.001, 0.003, 0.002]                  # worst at frame 1, not the last
+    sleeve = [0.004, 0.008, 0.02]
+    for d, b, sl in zip(tr, body, sleeve):
+        d["drift_by_part"] = {"body": {"vertices": 400, "mean": b, "across": b / 2, "along": b / 3},
+                              "sleeve": {"vertices": 100, "mean": sl, "across": sl / 4, "along": sl / 2}}
+        d["drift_across"], d["drift_along"] = 0.0011, 0.0022
+    md = bench.build_report(res)
+    assert "| body | 400 | 0.10 % | 0.30 % (frame 1) | 0.20 % | 0.10 % | 0.07 % |" in md
+    assert "| sleeve | 100 | 0.40 % | 2.00 % (frame 2) | 2.00 % | 0.50 % | 1.00 % |" in md
+    assert "| all | 500 | 0.10 % | 1.23 % (frame 2) | 1.23 % | 0.11 % | 0.22 % |" in md
+    # frames scored without parts (an old results file) give no table
+    for d in tr:
+        del d["drift_by_part"]
+    assert "Drift by ground-truth part" not in bench.build_report(res)
+
+
 def test_report_survives_json_round_trip(tmp_path):
     """results.json turns NaN into null and back; the report reads n/a, not 'nan'."""
     import json

@@ -170,6 +170,33 @@ def test_drift_ties_off_surface_vertices_to_their_closest_point():
         MT.correspondence_drift(frames[0], binding, frames[1], F)
 
 
+def test_drift_components_split_a_known_offset_across_and_along_a_plane():
+    # a flat ground truth (two triangles in z = 0) and vertices bound on it, then moved by a
+    # known amount across (z) and along (x, y) the plane
+    V_gt = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    F_gt = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    P = np.array([[0.2, 0.1, 0.0], [0.7, 0.4, 0.0], [0.3, 0.8, 0.0]])
+    binding = MT.bind_to_surface(P, V_gt, F_gt)
+    move = np.array([[0.03, -0.04, 0.0], [0.0, 0.0, -0.02], [0.06, 0.08, 0.05]])
+    across, along = MT.drift_components(P + move, binding, V_gt, F_gt)
+    np.testing.assert_allclose(across, [0.0, 0.02, 0.05], atol=1e-12)
+    np.testing.assert_allclose(along, [0.05, 0.0, 0.10], atol=1e-12)
+    # the parts add in quadrature to the drift, also on a curved surface that moves
+    frames, F = _gt_sequence(3)
+    Vn = M.vertex_normals(frames[0], F)
+    V_track0 = frames[0][::5] + 0.01 * Vn[::5]
+    binding = MT.bind_to_surface(V_track0, frames[0], F)
+    Vt = frames[2][::5] + np.array([0.01, 0.0, -0.02])
+    across, along = MT.drift_components(Vt, binding, frames[2], F)
+    np.testing.assert_allclose(np.hypot(across, along),
+                               MT.correspondence_drift(Vt, binding, frames[2], F), atol=1e-12)
+    # at frame 0 the vertices 1 cm outside are off the surface, not slid along it
+    across0, along0 = MT.drift_components(V_track0, binding, frames[0], F)
+    assert np.all(across0 > 0.008) and np.median(along0) < 0.1 * np.median(across0)
+    with pytest.raises(MT.MetricsError, match="vertices"):
+        MT.drift_components(frames[0], binding, frames[1], F)
+
+
 # -- silhouette IoU ----------------------------------------------------------------------------
 def test_mesh_exactly_inside_its_own_mask_gives_iou_one():
     V, F = M.icosphere(3)

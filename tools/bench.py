@@ -168,14 +168,26 @@ def surface_metrics(V, F, data: CaptureData, frame, samples: int = 20000) -> dic
     return {"to_gt": to_gt, "from_gt": from_gt, "sd": 0.5 * (to_gt + from_gt)}
 
 
-def frame_metrics(V, F, data: CaptureData, frame, binding=None, intersections: bool = True) -> dict:
-    """All per-frame metrics of one mesh: drift (with a binding), surface distance, IoU."""
+def frame_metrics(V, F, data: CaptureData, frame, binding=None, intersections: bool = True,
+                  parts=None) -> dict:
+    """All per-frame metrics of one mesh: drift (with a binding; split across and along the
+    surface, and by ground-truth part with ``parts``, :func:`vertex_parts`), surface
+    distance, IoU."""
     from elastic_mesh_capture.core import metrics as M
 
     out = surface_metrics(V, F, data, frame)
     if binding is not None:
         d = M.correspondence_drift(V, binding, data.gt(frame), data.F_gt) / data.height
-        out.update(drift_mean=float(d.mean()), drift_max=float(d.max()))
+        across, along = (x / data.height for x in M.drift_components(V, binding, data.gt(frame), data.F_gt))
+        out.update(drift_mean=float(d.mean()), drift_max=float(d.max()),
+                   drift_across=float(across.mean()), drift_along=float(along.mean()))
+        if parts is not None:
+            out["drift_by_part"] = {
+                data.part_names[p]: {"vertices": int(np.sum(parts == p)),
+                                     "mean": float(d[parts == p].mean()),
+                                     "across": float(across[parts == p].mean()),
+                                     "along": float(along[parts == p].mean())}
+                for p in np.unique(parts)}
     ious = M.silhouette_ious(V, F, data.rig, data.masks(frame))
     vals = np.array([v for v in ious.values() if np.isfinite(v)])
     out.update(iou_min=float(vals.min()), iou_mean=float(vals.mean()), iou=ious)
@@ -362,7 +374,8 @@ def bench_capture(data: CaptureData, settings, args, log=print) -> tuple[dict, d
     binding = bind_to_surface(Vs[0], data.gt(frames[0]), data.F_gt)
     done = frames[: len(Vs)]
     methods = {}
-    tr = [dict(frame=f, **frame_metrics(V, F, data, f, binding)) for f, V in zip(done, Vs)]
+    parts = vertex_parts(binding, data)
+    tr = [dict(frame=f, **frame_metrics(V, F, data, f, binding, parts=parts)) for f, V in zip(done, Vs)]
     for d, sec, dg in zip(tr, run["seconds"], run["diagnostics"]):
         d["seconds"] = sec
         d["stage_seconds"] = dg.get("stage_seconds", {})
@@ -847,6 +860,35 @@ def frame_table(cap: dict) -> list[str]:
     return L
 
 
+def drift_parts_table(cap: dict) -> list[str]:
+    """The tracker's drift by ground-truth part: at the first frame, at the part's worst frame
+    and at the last frame, with the last frame's split across / along the surface."""
+    fr = [d for d in cap["methods"]["tracker"]["frames"] if d.get("drift_by_part")]
+    if not fr:
+        return []
+    L = ["Drift by ground-truth part (each tracked vertex belongs to the part of the point it was "
+         "tied to at the first frame). *Across* is the drift's component along the surface normal "
+         "there (how far off the surface the vertex is; at the first frame it is all of the "
+         "drift), *along* the rest (how far it has slid from its point); both are means over "
+         "the part's vertices (`core.metrics.drift_components`), so they do not add up to the "
+         "mean drift.", "",
+         f"| part | vertices | drift, frame {fr[0]['frame']} | worst frame | drift, frame "
+         f"{fr[-1]['frame']} | across | along |", "|---|---|---|---|---|---|---|"]
+
+    def row(name, n, series, last_across, last_along):
+        worst = int(np.argmax(series))
+        return (f"| {name} | {n} | {_pct(series[0])} | {_pct(series[worst])} (frame "
+                f"{fr[worst]['frame']}) | {_pct(series[-1])} | {_pct(last_across)} | "
+                f"{_pct(last_along)} |")
+    for name, info in fr[-1]["drift_by_part"].items():
+        L.append(row(name, info["vertices"], [d["drift_by_part"][name]["mean"] for d in fr],
+                     info["across"], info["along"]))
+    n_all = sum(i["vertices"] for i in fr[-1]["drift_by_part"].values())
+    L.append(row("all", n_all, [d["drift_mean"] for d in fr], fr[-1]["drift_across"],
+                 fr[-1]["drift_along"]))
+    return L
+
+
 def acceptance(cap: dict) -> list[str]:
     """Issue 4's Done-when on this capture, checked from the numbers (PASS/FAIL lines)."""
     tr = cap["methods"]["tracker"]
@@ -982,6 +1024,9 @@ def build_report(results: dict) -> str:
             L += [f"| {k} | {v:.3f} |" for k, v in sorted(stages.items(), key=lambda kv: -kv[1])]
             L += [""]
         L += ["Per frame (tracker):", ""] + frame_table(cap) + [""]
+        parts_rows = drift_parts_table(cap)
+        if parts_rows:
+            L += parts_rows + [""]
         L += [f"![drift]({'docs/benchmarks/' + name + '_drift.png'}) "
               f"![iou]({'docs/benchmarks/' + name + '_iou.png'})", ""]
         if "legs" in cap:
