@@ -118,6 +118,16 @@ def test_drift_by_part_table_is_built_from_the_frames():
     assert "Drift by ground-truth part" not in bench.build_report(res)
 
 
+def test_each_section_names_the_machine_it_ran_on():
+    run = bench._run_info(12.0)
+    assert run["host"] and run["cpu"] and run["cores"] >= 1
+    line = bench._section_run({"run": run, "command": "./emc bench"})
+    assert f"on `{run['host']}` ({run['cpu']}, {run['cores']} logical cores)" in line
+    # a section stored before the machine was recorded says nothing about it
+    old = {k: v for k, v in run.items() if k not in ("host", "cpu", "cores")}
+    assert " on `" not in bench._section_run({"run": old, "command": "./emc bench"})
+
+
 def test_report_survives_json_round_trip(tmp_path):
     """results.json turns NaN into null and back; the report reads n/a, not 'nan'."""
     import json

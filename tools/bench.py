@@ -985,6 +985,11 @@ def build_report(results: dict) -> str:
          f"- host `{m.get('hostname')}`, CPU {m.get('cpu')}, {m.get('cores')} logical cores, load "
          f"average at start {m.get('load_average')} (the cores are shared with other jobs, so times "
          "are pessimistic)",
+         "- each section below names the machine it ran on (sections kept from an earlier "
+         "invocation may come from another one). The tracker is reproducible bit for bit on "
+         "one machine but not across CPU models: their floating-point rounding differs (numpy's "
+         "and OpenCV's vector code paths), and over the tens of iterations of every frame such "
+         "differences grow into visible ones, so compare figures from the same machine",
          f"- Python {m.get('python')}, numpy {m.get('numpy')}, {m.get('platform')}",
          f"- last invocation started {m.get('date')} and took {_num(results.get('seconds'), '{:.0f}')} s: "
          f"`{results.get('command')}`",
@@ -1360,8 +1365,9 @@ def _run_info(seconds) -> dict:
         load = [round(x, 2) for x in os.getloadavg()]
     except OSError:
         load = None
+    m = machine_info()
     return {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "load_average": load, "seconds": seconds,
-            "commit": _COMMIT}
+            "commit": _COMMIT, "host": m["hostname"], "cpu": m["cpu"], "cores": m["cores"]}
 
 
 def _git_commit() -> str:
@@ -1392,7 +1398,9 @@ def _sections_total(results: dict) -> str:
 
 def _section_run(sec: dict) -> str:
     r = sec.get("run") or {}
-    return (f"Ran {r.get('date', '?')} at commit {r.get('commit', 'unknown')} in "
+    where = (f" on `{r['host']}` ({r.get('cpu')}, {r.get('cores')} logical cores)"
+             if r.get("host") else "")
+    return (f"Ran {r.get('date', '?')}{where} at commit {r.get('commit', 'unknown')} in "
             f"{_num(r.get('seconds'), '{:.0f}')} s (load average then {r.get('load_average')}); "
             f"reproduce: `{sec.get('command')}`")
 
