@@ -1360,13 +1360,10 @@ def main(argv=None) -> int:
 
 
 def _run_info(seconds) -> dict:
-    """When a section ran, the load average then, and how long it took."""
-    try:
-        load = [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        load = None
+    """When and where a section ran (host, CPU, cores), the load average then, and how long
+    it took."""
     m = machine_info()
-    return {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "load_average": load, "seconds": seconds,
+    return {"date": m["date"], "load_average": m["load_average"], "seconds": seconds,
             "commit": _COMMIT, "host": m["hostname"], "cpu": m["cpu"], "cores": m["cores"]}
 
 
