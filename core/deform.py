@@ -106,8 +106,12 @@ Two refinements of the contact response, off by default here and on for tracking
   released, F_s was. Released, the vertices are placed by the other forces instead of
   pushing, being held and pushing again.
 
-``collision_every = 0`` turns it off; when the starting mesh itself
-intersects (a user template), the guard is off for that deformation and says so in the result.
+``collision_every = 0`` turns it off. When the starting mesh itself intersects (a user
+template, or a remeshed visual hull where two parts nearly touch), the pairs it starts with are
+tolerated and only new ones are held back, so no frame has more intersecting pairs than its
+start (the result's ``contacts["tolerated_pairs"]`` counts them). Turning the guard off
+instead, as an earlier version did, let one such pair in a frame-0 mesh of the crossing
+capture grow to hundreds over the frames that followed.
 
 Refresh: visibility C_v, contour generators and V_empty are recomputed every ``refresh_every``
 (5) iterations (rendering the mesh is the most expensive step), vertex normals at every
@@ -442,10 +446,13 @@ class _ContactGuard:
                       "final_intersecting_pairs": None}
         self.last_held = np.zeros(len(V), bool)    # the vertices the last call held back
         t0 = time.perf_counter()
-        start = len(intersecting_pairs(V, F))
-        self.enabled = settings.collision_every > 0 and start == 0
-        if settings.collision_every > 0 and start:
-            self.stats["off"] = f"the starting mesh has {start} intersecting face pairs"
+        start = intersecting_pairs(V, F)
+        self.enabled = settings.collision_every > 0
+        # pairs that already intersect at the start (a user template, a remeshed hull where
+        # two parts nearly touch) are tolerated: only new pairs are held back
+        self.tolerated = _pair_keys(start, len(F))
+        if self.enabled and len(start):
+            self.stats["tolerated_pairs"] = int(len(start))
         self.clean = np.array(V, dtype=np.float64)
         self._A = vertex_adjacency(F, len(V)).tocsr() if self.enabled else None
         self.stats["seconds"] += time.perf_counter() - t0
@@ -464,6 +471,8 @@ class _ContactGuard:
         slide = int(self.s.collision_slide)
         for k in range(max(1, int(self.s.collision_passes)) + slide + 1):
             P = self._pairs(V, self.F, active=moved)
+            if len(self.tolerated) and len(P):
+                P = P[~np.isin(_pair_keys(P, len(self.F)), self.tolerated)]
             if len(P) == 0:
                 break
             if k == 0:
@@ -496,7 +505,8 @@ class _ContactGuard:
             u = np.where(held[:, None], 0.0, u)
         self.last_held = held
         self.stats["vertices_held"] += int(held.sum())
-        self.stats["final_intersecting_pairs"] = 0      # what the last pass left (or all reverted)
+        # what the last pass left (or all reverted); with tolerated pairs, not known here
+        self.stats["final_intersecting_pairs"] = None if len(self.tolerated) else 0
         self.clean = V.copy()
         self.stats["seconds"] += time.perf_counter() - t0
         return V, u
@@ -530,6 +540,12 @@ class _ContactGuard:
         u[idx] -= un[:, None] * m
         self.stats["vertices_slid"] += int(np.count_nonzero(dn < 0))
         return V, u
+
+
+def _pair_keys(P, m: int) -> np.ndarray:
+    """One int64 per face pair ``(i, j)``, ``i < j`` (of ``m`` faces), for set tests."""
+    P = np.asarray(P, np.int64).reshape(-1, 2)
+    return P[:, 0] * np.int64(m) + P[:, 1]
 
 
 def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None):

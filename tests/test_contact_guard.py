@@ -55,11 +55,25 @@ def test_sheets_pushed_together_stop_at_contact_with_no_intersections():
     assert np.allclose(res.V[back], free.V[back])
 
 
-def test_guard_is_off_and_says_why_when_the_start_intersects():
-    V, F, half = two_spheres(gap=-0.2)               # overlapping from the start
+def test_pairs_the_start_has_are_tolerated_and_no_new_ones_are_let_in():
+    """A starting mesh that already intersects (a user template, a remeshed hull where two
+    parts nearly touch) keeps the guard on: its pairs are tolerated, new ones held back."""
+    from elastic_mesh_capture.core.mesh import intersecting_pairs
+
+    V, F, half = two_spheres(gap=-0.05)              # overlapping a little from the start
+    start = {tuple(p) for p in intersecting_pairs(V, F)}
+    assert 0 < len(start) < 200
     model = PushTogether(V, F, half)
-    res = deform(V, model, IntegratorSettings(max_iterations=3, tol=0.0, fold_angle=180.0))
-    assert "starting mesh has" in res.contacts["off"] and res.contacts["checks"] == 0
+    s = IntegratorSettings(max_iterations=15, tol=0.0, fold_angle=180.0, divergence_travel=10.0,
+                           collision_every=5)
+    free = deform(V, model, IntegratorSettings(**{**s.__dict__, "collision_every": 0}))
+    assert self_intersections(free.V, F) > 3 * len(start), "unguarded, the overlap grows"
+    res = deform(V, model, s)
+    assert {tuple(p) for p in intersecting_pairs(res.V, F)} <= start
+    c = res.contacts
+    assert c["tolerated_pairs"] == len(start) and c["checks"] == 3
+    assert c["intersecting_pairs_found"] > 0 and c["vertices_held"] > 0
+    assert c["final_intersecting_pairs"] is None      # the caller counts what is left
 
 
 def test_backing_off_by_halves_ends_closer_to_the_contact_than_a_full_revert():
