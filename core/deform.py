@@ -446,12 +446,12 @@ class _ContactGuard:
                       "final_intersecting_pairs": None}
         self.last_held = np.zeros(len(V), bool)    # the vertices the last call held back
         t0 = time.perf_counter()
-        start = intersecting_pairs(V, F)
         self.enabled = settings.collision_every > 0
+        start = intersecting_pairs(V, F) if self.enabled else np.zeros((0, 2), np.int64)
         # pairs that already intersect at the start (a user template, a remeshed hull where
         # two parts nearly touch) are tolerated: only new pairs are held back
         self.tolerated = _pair_keys(start, len(F))
-        if self.enabled and len(start):
+        if len(start):
             self.stats["tolerated_pairs"] = int(len(start))
         self.clean = np.array(V, dtype=np.float64)
         self._A = vertex_adjacency(F, len(V)).tocsr() if self.enabled else None

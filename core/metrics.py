@@ -502,6 +502,12 @@ def correspondence_drift(V_track_t, binding: Binding, V_gt_t, F_gt) -> np.ndarra
     (n,) float64
         Drift per tracked vertex, world units.
     """
+    return np.linalg.norm(_drift_vectors(V_track_t, binding, V_gt_t, F_gt)[0], axis=1)
+
+
+def _drift_vectors(V_track_t, binding: Binding, V_gt_t, F_gt):
+    """``q_v - b_v`` (n, 3), tracked vertex minus bound point, and the checked ``V_gt_t``,
+    ``F_gt``; the inputs are checked as :func:`correspondence_drift` documents."""
     V_track_t = _as_V(V_track_t)
     V_gt_t, F_gt = _check_mesh(V_gt_t, F_gt, "ground truth")
     if len(V_track_t) != len(binding.face):
@@ -510,7 +516,7 @@ def correspondence_drift(V_track_t, binding: Binding, V_gt_t, F_gt) -> np.ndarra
     if len(binding.face) and binding.face.max() >= len(F_gt):
         raise MetricsError("binding refers to faces the ground-truth mesh does not have "
                            "(was it bound to another ground-truth topology?)")
-    return np.linalg.norm(V_track_t - binding.points(V_gt_t, F_gt), axis=1)
+    return V_track_t - binding.points(V_gt_t, F_gt), V_gt_t, F_gt
 
 
 def drift_components(V_track_t, binding: Binding, V_gt_t, F_gt) -> tuple[np.ndarray, np.ndarray]:
@@ -534,12 +540,7 @@ def drift_components(V_track_t, binding: Binding, V_gt_t, F_gt) -> tuple[np.ndar
     along : (n,) float64
         The length of the rest, world units.
     """
-    V_track_t = _as_V(V_track_t)
-    V_gt_t, F_gt = _check_mesh(V_gt_t, F_gt, "ground truth")
-    if len(V_track_t) != len(binding.face):
-        raise MetricsError(f"tracked mesh has {len(V_track_t)} vertices but the binding was made "
-                           f"for {len(binding.face)}")
-    d = V_track_t - binding.points(V_gt_t, F_gt)
+    d, V_gt_t, F_gt = _drift_vectors(V_track_t, binding, V_gt_t, F_gt)
     tri = V_gt_t[F_gt[binding.face]]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     ln = np.linalg.norm(n, axis=1)
