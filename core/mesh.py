@@ -19,7 +19,8 @@ __all__ = [
     "MeshError", "icosphere", "edges", "edge_faces", "vertex_adjacency", "face_normals",
     "face_areas", "vertex_normals", "edge_lengths", "is_watertight", "is_manifold",
     "euler_characteristic", "structural_springs", "flex_springs", "spring_lengths",
-    "geodesic_distances", "self_intersections", "intersecting_pairs", "remove_unreferenced",
+    "geodesic_distances", "self_intersections", "intersecting_pairs", "untangle",
+    "remove_unreferenced",
     "mesh_volume", "bounding_box",
 ]
 
@@ -671,3 +672,104 @@ def self_intersections(V, F, **kwargs) -> int:
     0
     """
     return int(len(intersecting_pairs(V, F, **kwargs)))
+
+
+def untangle(V, F, V_safe=None, halvings: int = 4, smoothing_rounds: int = 20,
+             return_stats: bool = False):
+    """Remove intersecting face pairs by moving only the vertices around them.
+
+    Two repairs, each local to the faces of the intersecting pairs (grown by one ring of
+    vertices whenever a round leaves a pair):
+
+    1. *Back off* (with ``V_safe``): the pairs' vertices go back towards their positions in
+       ``V_safe`` by halves (``halvings`` rounds), then all the way. ``V_safe`` is the same
+       mesh before the move that made the pairs (for the remesher, before the projection onto
+       the input surface); if it had no pair, this always ends without one, at worst with the
+       region back at ``V_safe``.
+    2. *Smooth* (if pairs are left, or without ``V_safe``): the region's vertices move to the
+       mean of their neighbours (``smoothing_rounds`` rounds at most), which unfolds the small
+       local creases that make such pairs.
+
+    Vertices outside the region do not move. After each round the pairs are re-tested among
+    the faces that have moved (a pair of faces that did not move cannot have changed).
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int32
+    V_safe : (n, 3) float64, optional
+        Positions to back off towards (same topology).
+    halvings : int
+        Back-off rounds by halves before the full back-off.
+    smoothing_rounds : int
+        Rounds of umbrella smoothing at most.
+    return_stats : bool
+        Also return a dict: ``pairs_before``, ``pairs_after``, ``vertices_moved``,
+        ``rounds``.
+
+    Returns
+    -------
+    V : (n, 3) float64
+        The repaired positions (``V`` itself, copied, when it had no pair).
+    stats : dict, only with ``return_stats``
+
+    Examples
+    --------
+    >>> V, F = icosphere(2)
+    >>> W = V.copy(); W[0] = -1.2 * V[0]          # one vertex pushed through the far side
+    >>> self_intersections(W, F) > 0
+    True
+    >>> self_intersections(untangle(W, F, V_safe=V), F)
+    0
+    """
+    V = _as_V(V).copy()
+    F = _as_F(F, len(V))
+    if V_safe is not None:
+        V_safe = _as_V(V_safe)
+        if V_safe.shape != V.shape:
+            raise MeshError(f"V_safe has shape {V_safe.shape}, V has {V.shape}")
+    P = intersecting_pairs(V, F)
+    stats = {"pairs_before": int(len(P)), "pairs_after": int(len(P)), "vertices_moved": 0,
+             "rounds": 0}
+    if len(P) == 0:
+        return (V, stats) if return_stats else V
+    A = vertex_adjacency(F, len(V)).astype(np.float64)
+    deg = np.maximum(np.asarray(A.sum(1)).ravel(), 1.0)
+    V_proj = V.copy()
+    keep = np.ones(len(V))                 # fraction of the move from V_safe that is kept
+    region = np.zeros(len(V), bool)
+    moved = np.zeros(len(V), bool)
+
+    def grow(P, region, ring: bool):
+        hit = np.zeros(len(V), bool)
+        hit[F[P.ravel()].ravel()] = True
+        if ring and not (hit & ~region).any():           # stuck: one ring more
+            hit |= A @ hit.astype(np.float64) > 0
+        return region | hit
+
+    def retest(V):
+        return intersecting_pairs(V, F, active=moved[F].any(axis=1))
+
+    rounds = [("halve", int(halvings))] if V_safe is not None else []
+    if V_safe is not None:
+        rounds.append(("safe", 8))               # repeated while the region grows
+    rounds.append(("smooth", int(smoothing_rounds)))
+    for step, count in rounds:
+        for _ in range(count):
+            if len(P) == 0:
+                break
+            grown = grow(P, region, ring=step == "smooth")
+            if step == "safe" and moved.any() and not (grown & ~region).any():
+                break                           # backed off all the way and still a pair
+            region = grown
+            if step == "smooth":
+                V[region] = (A @ V)[region] / deg[region, None]
+            else:
+                keep[region] = keep[region] * 0.5 if step == "halve" else 0.0
+                V[region] = V_safe[region] + keep[region, None] * (V_proj[region] - V_safe[region])
+            moved |= region
+            stats["rounds"] += 1
+            P = retest(V)
+    stats["pairs_after"] = int(len(P))
+    stats["vertices_moved"] = int(moved.sum())
+    return (V, stats) if return_stats else V

@@ -21,6 +21,15 @@ Choices the paper does not make, made here:
   4/3 L, and no face folds (each moved face's normal stays within ~72 degrees of its old one).
 * **Flip checks**: the new edge does not exist yet, the two new faces are not degenerate and
   do not fold against each other or against the old pair.
+* **No intersecting faces from the projection.** Projecting onto the closest point can fold
+  a sharp concave crease of the hull (where a leg meets the pelvis, say) so that two faces a
+  ring apart cross: on an Intel Xeon the crossing-full capture's frame-0 hull came out with
+  one such pair (on an AMD EPYC, none), and the tracker keeps a pair it starts with in every
+  frame. After each projection the vertices of any pair are backed off by halves towards
+  their relaxed positions, which the tangential relaxation leaves free of such folds, and
+  smoothed if that is not enough (:func:`core.mesh.untangle`); the rest of the mesh keeps its
+  projected positions. The price is one :func:`core.mesh.intersecting_pairs` per iteration,
+  about a tenth of the remesh's time (``return_stats`` reports each repair).
 * **L from the target vertex count.** A closed mesh of genus g has F = 2 V - 4 + 4 g faces,
   so F ~ 2 V; equilateral faces of edge L have area sqrt(3)/4 L^2, hence
   A ~ 2 V sqrt(3)/4 L^2 and L = sqrt(2 A / (sqrt(3) V)). Because the result's edges are not
@@ -32,6 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from .mesh import untangle
 from .threads import worker_count
 
 __all__ = ["target_edge_length", "edge_length_cv", "isotropic_remesh", "closest_points_on_mesh"]
@@ -424,7 +434,8 @@ def _relax(V, F, lam: float = 0.5):
 
 # -- driver ----------------------------------------------------------------------------------
 def isotropic_remesh(V, F, target_vertices: int | None = None, edge_length: float | None = None,
-                     iterations: int = 5, project: bool = True, return_stats: bool = False):
+                     iterations: int = 5, project: bool = True, untangle_pairs: bool = True,
+                     return_stats: bool = False):
     """Remesh a closed manifold triangle mesh to near-uniform edges.
 
     Parameters
@@ -442,8 +453,14 @@ def isotropic_remesh(V, F, target_vertices: int | None = None, edge_length: floa
         more are run when the count is off by more than 5%.
     project : bool
         Project vertices back onto the input surface after each relaxation.
+    untangle_pairs : bool
+        After each projection, remove any intersecting face pair it made with
+        :func:`core.mesh.untangle`, backing the pair's vertices off towards their relaxed,
+        unprojected positions (see the module notes).
     return_stats : bool
-        Also return a dict: ``edge_length``, ``cv_before``, ``cv_after``, ``vertices``.
+        Also return a dict: ``edge_length``, ``cv_before``, ``cv_after``, ``vertices``,
+        ``iterations`` and ``untangled`` (one entry per projection that made intersecting
+        pairs: the iteration and :func:`core.mesh.untangle`'s counts).
 
     Returns
     -------
@@ -472,6 +489,7 @@ def isotropic_remesh(V, F, target_vertices: int | None = None, edge_length: floa
     surface = _Surface(V, F) if project else None
     total = int(iterations)
     it = 0
+    untangled = []
     while it < total:
         L_used = L
         V, F = _split_long(V, F, 4.0 / 3.0 * L)
@@ -481,13 +499,18 @@ def isotropic_remesh(V, F, target_vertices: int | None = None, edge_length: floa
         it += 1
         if surface is not None:
             # 8 candidate triangles per vertex while iterating, 16 for the final positions.
+            V_relaxed = V
             V = surface.project(V, k=8 if it < total else None)
+            if untangle_pairs:
+                V, u = untangle(V, F, V_safe=V_relaxed, return_stats=True)
+                if u["pairs_before"]:
+                    untangled.append({"iteration": it, **u})
         if target_vertices is not None:
             ratio = len(V) / int(target_vertices)
             L *= np.sqrt(ratio)
             if it == total and abs(ratio - 1) > 0.05 and total < int(iterations) + 3:
                 total += 1
     stats = {"edge_length": L_used, "cv_before": cv0, "cv_after": edge_length_cv(V, F),
-             "vertices": len(V), "iterations": it}
+             "vertices": len(V), "iterations": it, "untangled": untangled}
     out = (V, F.astype(np.int32))
     return (*out, stats) if return_stats else out

@@ -189,3 +189,48 @@ def test_remove_unreferenced_and_errors():
         M.face_normals(V, F[:, :2])
     with pytest.raises(M.MeshError, match="indices"):
         M.face_normals(V[:10], F)
+
+
+def _pierced_sphere(depth=-1.2):
+    """An icosphere with vertex 0 pushed through the far side (its fan crosses the surface)."""
+    V, F = M.icosphere(2)
+    W = V.copy()
+    W[0] = depth * V[0]
+    assert M.self_intersections(W, F) > 0
+    return V, W, F
+
+
+def test_untangle_backs_off_only_the_vertices_of_the_pairs():
+    V, W, F = _pierced_sphere()
+    pairs = M.intersecting_pairs(W, F)
+    U, st = M.untangle(W, F, V_safe=V, return_stats=True)
+    assert M.self_intersections(U, F) == 0
+    assert st["pairs_before"] == len(pairs) and st["pairs_after"] == 0
+    # Only vertices of faces in a pair moved, and all the others are bit-for-bit unchanged.
+    touched = np.zeros(len(V), bool)
+    touched[F[pairs.ravel()].ravel()] = True
+    moved = np.any(U != W, axis=1)
+    assert moved[0] and not np.any(moved & ~touched)
+    assert st["vertices_moved"] >= moved.sum()
+    # The pushed vertex backed off by halves along its move: it is on the segment from its
+    # safe position, a power of 1/2 of the way.
+    frac = np.dot(U[0] - V[0], W[0] - V[0]) / np.dot(W[0] - V[0], W[0] - V[0])
+    assert np.allclose(U[0], V[0] + frac * (W[0] - V[0]))
+    assert frac in (0.5, 0.25, 0.125, 0.0625, 0.0)
+
+
+def test_untangle_smooths_when_there_is_no_safe_position():
+    V, W, F = _pierced_sphere(-1.5)
+    for safe in (None, W):                  # no safe positions, or "safe" ones that intersect
+        U, st = M.untangle(W, F, V_safe=safe, return_stats=True)
+        assert M.self_intersections(U, F) == 0 and st["pairs_after"] == 0
+        assert np.linalg.norm(U[0]) < 1.0       # pulled back inside the sphere
+
+
+def test_untangle_leaves_a_clean_mesh_and_checks_shapes():
+    V, F = M.icosphere(2)
+    U, st = M.untangle(V, F, V_safe=V * 0.9, return_stats=True)
+    assert np.array_equal(U, V) and U is not V
+    assert st == {"pairs_before": 0, "pairs_after": 0, "vertices_moved": 0, "rounds": 0}
+    with pytest.raises(M.MeshError, match="V_safe has shape"):
+        M.untangle(V, F, V_safe=V[:-1])

@@ -246,3 +246,21 @@ def test_closest_points_on_mesh():
     assert np.all(np.einsum("ij,ij->i", q, d) > 0.98)
     # A vertex is its own closest point.
     assert np.allclose(closest_points_on_mesh(V[:10] * 1.0, V, F), V[:10])
+
+
+def test_remesh_removes_a_pair_its_projection_makes(hull, folding_projection):
+    # the remesher backs the folded vertex off, and reports it
+    from elastic_mesh_capture.core.mesh import self_intersections
+
+    _, V, F = hull
+    V1, F1, st1 = isotropic_remesh(V, F, target_vertices=600, untangle_pairs=False,
+                                   return_stats=True)
+    assert self_intersections(V1, F1) > 0 and st1["untangled"] == []
+    V2, F2, st2 = isotropic_remesh(V, F, target_vertices=600, return_stats=True)
+    assert np.array_equal(F1, F2)
+    assert self_intersections(V2, F2) == 0
+    assert [u["iteration"] for u in st2["untangled"]] == [st2["iterations"]]
+    assert st2["untangled"][0]["pairs_before"] > 0 and st2["untangled"][0]["pairs_after"] == 0
+    # Everything the repair did not touch keeps its projected position.
+    n = st2["untangled"][0]["vertices_moved"]
+    assert 0 < np.any(V1 != V2, axis=1).sum() <= n < 0.05 * len(V2)
