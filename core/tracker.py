@@ -258,10 +258,11 @@ def _initial_state(frame: Frame, settings: TrackerSettings, template=None):
     masks, rig = _masks_rig(frame)
     if template is None:
         try:
-            Vh, Fh = visual_hull_mesh(masks, rig, target_vertices=settings.vertices,
-                                      resolution=settings.hull_resolution,
-                                      tolerance=settings.hull_tolerance,
-                                      bounds=settings.hull_bounds, frame=frame.number)
+            Vh, Fh, hull_stats = visual_hull_mesh(masks, rig, target_vertices=settings.vertices,
+                                                  resolution=settings.hull_resolution,
+                                                  tolerance=settings.hull_tolerance,
+                                                  bounds=settings.hull_bounds,
+                                                  frame=frame.number, return_stats=True)
         except HullError as e:
             raise TrackError(f"frame {frame.number}: visual hull failed: {e}", frame.number) from e
         t_hull = time.perf_counter() - t0
@@ -273,6 +274,7 @@ def _initial_state(frame: Frame, settings: TrackerSettings, template=None):
     else:
         Vt, Ft = template
         t_hull = 0.0
+        hull_stats = None
         V, F, diag = fit_template(np.asarray(Vt, np.float64), np.asarray(Ft, np.int32), frame,
                                   weights=ForceWeights.intra_frame(
                                       settings.weights.alpha, settings.weights.beta,
@@ -285,6 +287,9 @@ def _initial_state(frame: Frame, settings: TrackerSettings, template=None):
          "vertices": int(len(V)), "faces": int(len(F)),
          "seconds": time.perf_counter() - t0, "stage_seconds": {"visual_hull": t_hull},
          "cameras": [c.name for c in frame.cameras]}
+    if hull_stats is not None:
+        # intersecting face pairs the remesher's projection made and removed (core.remesh)
+        d["hull_pairs_repaired"] = sum(u["pairs_before"] for u in hull_stats["untangled"])
     for k in ("iterations", "converged", "stopped_by", "best_iteration", "force_means", "E_e_mean"):
         if k in diag:
             d[k] = diag[k]

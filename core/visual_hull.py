@@ -587,24 +587,31 @@ def hull_mesh(volume: HullVolume, min_component: float = 0.01):
 
 def visual_hull_mesh(masks, rig: Rig, target_vertices: int | None = 20000, voxel_size=None,
                      resolution: int = 100, tolerance: int = 0, bounds=None, frame=None,
-                     min_component: float = 0.01, remesh_iterations: int = 5):
+                     min_component: float = 0.01, remesh_iterations: int = 5,
+                     return_stats: bool = False):
     """Visual hull mesh of one frame, optionally remeshed to near-uniform edges.
 
     Parameters are those of :func:`visual_hull` and :func:`hull_mesh`, plus
-    ``target_vertices`` (None: return the raw iso-surface) and ``remesh_iterations``
-    (see :func:`.remesh.isotropic_remesh`).
+    ``target_vertices`` (None: return the raw iso-surface), ``remesh_iterations``
+    (see :func:`.remesh.isotropic_remesh`) and ``return_stats``.
 
     Returns
     -------
     V : (n, 3) float64
     F : (m, 3) int32
         Watertight, manifold, outward oriented.
+    stats : dict, only with ``return_stats``
+        The remesher's (:func:`.remesh.isotropic_remesh`), with ``raw_vertices`` added; only
+        ``raw_vertices`` without remeshing.
     """
     vol = visual_hull(masks, rig, voxel_size=voxel_size, resolution=resolution,
                       tolerance=tolerance, bounds=bounds, frame=frame)
     V, F = hull_mesh(vol, min_component=min_component)
-    if target_vertices is None:
-        return V, F
-    from .remesh import isotropic_remesh
+    stats = {"raw_vertices": int(len(V))}
+    if target_vertices is not None:
+        from .remesh import isotropic_remesh
 
-    return isotropic_remesh(V, F, target_vertices=target_vertices, iterations=remesh_iterations)
+        V, F, st = isotropic_remesh(V, F, target_vertices=target_vertices,
+                                    iterations=remesh_iterations, return_stats=True)
+        stats.update(st)
+    return (V, F, stats) if return_stats else (V, F)

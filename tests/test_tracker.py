@@ -140,3 +140,16 @@ def test_tracking_does_not_depend_on_the_thread_count(capture, monkeypatch):
         assert np.array_equal(a.V, b.V), a.frame
     assert "read_ahead_seconds" in runs["2"][2].diagnostics
     assert runs["2"][2].diagnostics["read_ahead_seconds"] > 0
+
+
+def test_frame_zero_reports_and_removes_pairs_the_hull_remesh_made(capture, folding_projection,
+                                                                   monkeypatch):
+    # frame 0 starts clean and says what the remesher repaired
+    from elastic_mesh_capture.core import remesh
+
+    frame = FrameLoader(capture).frame(0)
+    V, F, d = tracker.initial_state(frame, _settings())
+    assert d["hull_pairs_repaired"] > 0
+    assert d["self_intersections"] == 0
+    monkeypatch.setattr(remesh._Surface, "project", folding_projection)
+    assert tracker.initial_state(frame, _settings())[2]["hull_pairs_repaired"] == 0
