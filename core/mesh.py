@@ -755,11 +755,11 @@ def untangle(V, F, V_safe=None, halvings: int = 4, smoothing_rounds: int = 20,
         rounds.append(("safe", 8))               # repeated while the region grows
     rounds.append(("smooth", int(smoothing_rounds)))
     for step, count in rounds:
-        for _ in range(count):
+        for i in range(count):
             if len(P) == 0:
                 break
             grown = grow(P, region, ring=step == "smooth")
-            if step == "safe" and moved.any() and not (grown & ~region).any():
+            if step == "safe" and i > 0 and not (grown & ~region).any():
                 break                           # backed off all the way and still a pair
             region = grown
             if step == "smooth":

@@ -234,3 +234,11 @@ def test_untangle_leaves_a_clean_mesh_and_checks_shapes():
     assert st == {"pairs_before": 0, "pairs_after": 0, "vertices_moved": 0, "rounds": 0}
     with pytest.raises(M.MeshError, match="V_safe has shape"):
         M.untangle(V, F, V_safe=V[:-1])
+
+
+def test_untangle_backs_off_all_the_way_when_halving_is_not_enough():
+    V, W, F = _pierced_sphere(-4.0)          # half way back is still through the far side
+    U, st = M.untangle(W, F, V_safe=V, halvings=1, smoothing_rounds=0, return_stats=True)
+    assert st["pairs_after"] == 0 and M.self_intersections(U, F) == 0
+    np.testing.assert_array_equal(U[0], V[0])
+    assert st["rounds"] == 2
