@@ -99,7 +99,8 @@ def _setup_scene(spec: Spec, texture_path: Path):
     scene.render.use_motion_blur = False
 
     world = bpy.data.worlds.new("ambient")
-    world.use_nodes = True
+    if bpy.app.version < (5, 0, 0):        # node trees always on from 5.0 (use_nodes deprecated)
+        world.use_nodes = True
     bg = world.node_tree.nodes["Background"]
     bg.inputs["Color"].default_value = (0.45, 0.45, 0.45, 1.0)
     bg.inputs["Strength"].default_value = 1.0
@@ -131,7 +132,8 @@ def _setup_scene(spec: Spec, texture_path: Path):
     img = bpy.data.images.load(str(texture_path))
     img.pack()
     mat = bpy.data.materials.new("subject")
-    mat.use_nodes = True
+    if bpy.app.version < (5, 0, 0):
+        mat.use_nodes = True
     nt = mat.node_tree
     bsdf = nt.nodes["Principled BSDF"]
     bsdf.inputs["Roughness"].default_value = 0.7
