@@ -25,11 +25,14 @@ Choices the paper does not make, made here:
   a sharp concave crease of the hull (where a leg meets the pelvis, say) so that two faces a
   ring apart cross: on an Intel Xeon the crossing-full capture's frame-0 hull came out with
   one such pair (on an AMD EPYC, none), and the tracker keeps a pair it starts with in every
-  frame. After each projection the vertices of any pair are backed off by halves towards
+  frame. After the last projection the vertices of any pair are backed off by halves towards
   their relaxed positions, which the tangential relaxation leaves free of such folds, and
   smoothed if that is not enough (:func:`core.mesh.untangle`); the rest of the mesh keeps its
-  projected positions. The price is one :func:`core.mesh.intersecting_pairs` per iteration,
-  about a tenth of the remesh's time (``return_stats`` reports each repair).
+  projected positions. Only the last: the earlier projections' pairs are undone by the next
+  iterations' relaxation anyway (on dome-lkB at 20,000 vertices they made 11, 7 and 3 pairs
+  and the result had none), and repairing them too changed the result (the check of
+  tools/check_visual_hull.py fell from 0.9601 to 0.9599 IoU in camera 0) and took 45 % longer.
+  The price is one :func:`core.mesh.intersecting_pairs` (``return_stats`` reports a repair).
 * **L from the target vertex count.** A closed mesh of genus g has F = 2 V - 4 + 4 g faces,
   so F ~ 2 V; equilateral faces of edge L have area sqrt(3)/4 L^2, hence
   A ~ 2 V sqrt(3)/4 L^2 and L = sqrt(2 A / (sqrt(3) V)). Because the result's edges are not
@@ -454,7 +457,7 @@ def isotropic_remesh(V, F, target_vertices: int | None = None, edge_length: floa
     project : bool
         Project vertices back onto the input surface after each relaxation.
     untangle_pairs : bool
-        After each projection, remove any intersecting face pair it made with
+        After the last projection, remove any intersecting face pair it made with
         :func:`core.mesh.untangle`, backing the pair's vertices off towards their relaxed,
         unprojected positions (see the module notes).
     return_stats : bool
@@ -500,8 +503,9 @@ def isotropic_remesh(V, F, target_vertices: int | None = None, edge_length: floa
         if surface is not None:
             # 8 candidate triangles per vertex while iterating, 16 for the final positions.
             V_relaxed = V
-            V = surface.project(V, k=8 if it < total else None)
-            if untangle_pairs:
+            last = it >= total
+            V = surface.project(V, k=None if last else 8)
+            if untangle_pairs and last:
                 V, u = untangle(V, F, V_safe=V_relaxed, return_stats=True)
                 if u["pairs_before"]:
                     untangled.append({"iteration": it, **u})
