@@ -684,8 +684,8 @@ def untangle(V, F, V_safe=None, halvings: int = 4, smoothing_rounds: int = 20,
     1. *Back off* (with ``V_safe``): the pairs' vertices go back towards their positions in
        ``V_safe`` by halves (``halvings`` rounds), then all the way. ``V_safe`` is the same
        mesh before the move that made the pairs (for the remesher, before the projection onto
-       the input surface); if it had no pair, this always ends without one, at worst with the
-       region back at ``V_safe``.
+       the input surface). If it had no pair, this ends without one once the region holds
+       every face that a pair reaches (the full back-off is repeated while the region grows).
     2. *Smooth* (if pairs are left, or without ``V_safe``): the region's vertices move to the
        mean of their neighbours (``smoothing_rounds`` rounds at most), which unfolds the small
        local creases that make such pairs.

@@ -26,8 +26,8 @@ Choices the paper does not make, made here:
   ring apart cross: on an Intel Xeon the crossing-full capture's frame-0 hull came out with
   one such pair (on an AMD EPYC, none), and the tracker keeps a pair it starts with in every
   frame. After the last projection the vertices of any pair are backed off by halves towards
-  their relaxed positions, which the tangential relaxation leaves free of such folds, and
-  smoothed if that is not enough (:func:`core.mesh.untangle`); the rest of the mesh keeps its
+  their relaxed positions (which had no pair on the captures here), and smoothed if that is
+  not enough (:func:`core.mesh.untangle`); the rest of the mesh keeps its
   projected positions. Only the last: the earlier projections' pairs are undone by the next
   iterations' relaxation anyway (on dome-lkB at 20,000 vertices they made 11, 7 and 3 pairs
   and the result had none), and repairing them too changed the result (the check of
@@ -462,8 +462,9 @@ def isotropic_remesh(V, F, target_vertices: int | None = None, edge_length: floa
         unprojected positions (see the module notes).
     return_stats : bool
         Also return a dict: ``edge_length``, ``cv_before``, ``cv_after``, ``vertices``,
-        ``iterations`` and ``untangled`` (one entry per projection that made intersecting
-        pairs: the iteration and :func:`core.mesh.untangle`'s counts).
+        ``iterations`` and ``untangled`` (one entry per last-iteration projection that made
+        intersecting pairs: the iteration and :func:`core.mesh.untangle`'s counts; an extra
+        iteration run for the vertex count is a last one too).
 
     Returns
     -------
