@@ -628,6 +628,64 @@ def variants_table(var: dict) -> list[str]:
     return L
 
 
+#: Jittered frame-0 starts of the sensitivity section: Gaussian noise of this standard
+#: deviation (world units; a micrometre on the captures here) on every vertex, one per seed.
+JITTER_SIGMA = 1e-6
+JITTER_SEEDS = (1, 2, 3)
+
+
+def jittered_start(V0, F, frame: int, seed: int, sigma: float = JITTER_SIGMA) -> dict:
+    """A tracker resume state at ``frame``: the frame-0 mesh ``V0`` moved by Gaussian noise of
+    standard deviation ``sigma`` (same noise for every call with the same ``seed``)."""
+    V = np.asarray(V0, np.float64) + np.random.default_rng(seed).normal(scale=sigma,
+                                                                        size=np.shape(V0))
+    return {"frame": int(frame), "V": V, "V_prev": V, "faces": F, "rest": V}
+
+
+def bench_sensitivity(runs: dict, settings, seeds=JITTER_SEEDS, sigma: float = JITTER_SIGMA,
+                      log=print) -> dict:
+    """How much the headline figures move when the frame-0 mesh moves by ``sigma``: each
+    capture of ``runs`` (name -> (data, run)) is tracked again from jittered copies of its
+    frame-0 mesh, scored against the same binding. The spread is the noise floor under which a
+    difference between two variants (or two commits) says nothing."""
+    t0 = time.perf_counter()
+    out = {}
+    for name, (data, full) in runs.items():
+        frames, F, V0 = full["frames"], full["F"], full["V"][0]
+        rows = {}
+        for seed in (None, *seeds):
+            if seed is None:
+                Vs, err = full["V"], None
+            else:
+                log(f"[sensitivity {data.name}] frame-0 mesh jittered, seed {seed}")
+                run = run_tracker(data, frames, settings,
+                                  resume=jittered_start(V0, F, frames[0], seed, sigma), log=log)
+                Vs, err = run["V"], run["error"]
+            pf = [frame_metrics(V, F, data, f, full["binding"], intersections=False)
+                  for f, V in zip(frames, Vs)]
+            rows["unjittered" if seed is None else f"seed {seed}"] = {
+                "seed": seed, "frames_done": len(Vs), "error": err,
+                "drift_worst": float(max(d["drift_mean"] for d in pf)),
+                "drift_last": float(pf[-1]["drift_mean"]),
+                "iou_min": float(min(d["iou_min"] for d in pf[1:] or pf))}
+        worst = [r["drift_worst"] for r in rows.values()]
+        out[data.name] = {"rows": rows, "drift_worst_spread": float(max(worst) - min(worst))}
+    return {"captures": out, "sigma": sigma, "seconds": time.perf_counter() - t0}
+
+
+def sensitivity_table(sens: dict) -> list[str]:
+    L = ["| capture | frame-0 mesh | worst-frame drift | last-frame drift | IoU min |",
+         "|---|---|---|---|---|"]
+    for cap, c in sens["captures"].items():
+        for name, r in c["rows"].items():
+            L.append(f"| {cap} | {name} | {_pct(r['drift_worst'])} | {_pct(r['drift_last'])} | "
+                     f"{_num(r['iou_min'], '{:.4f}')}"
+                     + (" (stopped)" if isinstance(r.get("error"), str) else "") + " |")
+    L += [""] + [f"- {cap}: worst-frame drift spread (largest minus smallest of the rows above) "
+                 f"{_pct(c['drift_worst_spread'])} of the height" for cap, c in sens["captures"].items()]
+    return L
+
+
 # ============================================================================================
 # issue 3 checks and speed
 # ============================================================================================
@@ -1062,6 +1120,15 @@ def build_report(results: dict) -> str:
               "mesh of t); *flow damping*: the motion flow's coarse rigid solves "
               "(`core.motion_flow`, `damping`).", "", _section_run(var), ""]
         L += variants_table(var) + [""]
+    sens = results.get("sensitivity")
+    if sens:
+        L += ["## Sensitivity to the frame-0 mesh", "",
+              f"Each capture tracked again from its frame-0 mesh with every vertex moved by "
+              f"Gaussian noise of {sens['sigma']:g} world units (per seed), scored against the same "
+              "binding as the capture sections. Tracking is deterministic on one machine, but the "
+              "deformation amplifies tiny differences: differences between variants, ablations or "
+              "commits smaller than this spread are noise.", "", _section_run(sens), ""]
+        L += sensitivity_table(sens) + [""]
     i3 = results.get("issue3")
     if i3:
         L += ["## Issue 3 checks (visual hull, initial mesh)", "",
@@ -1243,6 +1310,11 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-ablations", action="store_true")
     ap.add_argument("--skip-variants", action="store_true",
                     help="skip the whole-capture variants (CAPTURE_VARIANTS: warm start, ...)")
+    ap.add_argument("--skip-sensitivity", action="store_true",
+                    help="skip the tracks from jittered frame-0 meshes (JITTER_SEEDS)")
+    ap.add_argument("--sensitivity-captures", default="kimono,crossing",
+                    help="captures of the sensitivity section, among those benchmarked "
+                         "(default kimono,crossing)")
     ap.add_argument("--skip-issue3", action="store_true")
     ap.add_argument("--skip-dome-check", action="store_true", help="skip tools/check_visual_hull.py")
     ap.add_argument("--skip-speed", action="store_true")
@@ -1330,6 +1402,12 @@ def main(argv=None) -> int:
             var["command"] = command
             var["run"] = _run_info(var["seconds"])
             save_section(out_dir, "variants", var)
+        sens_runs = {n: runs[n] for n in args.sensitivity_captures.split(",") if n in runs}
+        if not args.skip_sensitivity and sens_runs:
+            sens = bench_sensitivity(sens_runs, settings)
+            sens["command"] = command
+            sens["run"] = _run_info(sens["seconds"])
+            save_section(out_dir, "sensitivity", sens)
         if not args.skip_issue3:
             sample = runs.get("sample")
             i3 = bench_issue3(sample[0] if sample else None, sample[1] if sample else None, settings, args)
@@ -1386,7 +1464,8 @@ _COMMIT = _git_commit()
 
 def _sections_total(results: dict) -> str:
     secs = [("capture " + k, c) for k, c in results.get("captures", {}).items()]
-    secs += [(k, results[k]) for k in ("ablations", "variants", "issue3", "speed") if results.get(k)]
+    secs += [(k, results[k]) for k in ("ablations", "variants", "sensitivity", "issue3", "speed")
+             if results.get(k)]
     parts = [f"{n} {_num((c.get('run') or {}).get('seconds', c.get('seconds')), '{:.0f}')} s" for n, c in secs]
     tot = sum(float((c.get("run") or {}).get("seconds", c.get("seconds", 0.0)) or 0.0) for _, c in secs
               if np.isfinite(float((c.get("run") or {}).get("seconds", c.get("seconds", 0.0)) or 0.0)))
