@@ -173,3 +173,48 @@ def test_speed_report_judges_each_vertex_count_against_its_target():
     assert "**2.7 s per tracked frame** (median; frames 2.5, 2.9) -> **PASS** (target <= 3 s)" in md
     assert "**11.5 s per tracked frame** (median; frames 12.0, 11.0) -> **FAIL** (target <= 10 s)" in md
     assert "peak memory 900 MiB -> **PASS**" in md and "peak memory 5000 MiB -> **FAIL**" in md
+
+
+def test_sensitivity_tracks_from_jittered_starts_and_reports_the_spread(monkeypatch):
+    V0 = np.random.default_rng(0).normal(size=(50, 3))
+    F = np.zeros((1, 3), np.int32)
+    starts = []
+
+    def fake_tracker(data, frames, settings, resume=None, log=None):
+        starts.append(resume)
+        # a "track" whose drift is the start's offset from V0, amplified
+        off = float(np.abs(resume["V"] - V0).mean())
+        return {"V": [resume["V"] + k * off for k in range(len(frames))], "error": None}
+
+    def fake_metrics(V, F, data, f, binding, intersections=True):
+        return {"drift_mean": float(np.abs(V - V0).mean()) * 1e3,
+                "iou_min": 0.9 if f == 0 else 0.97 - 0.001 * f}
+
+    monkeypatch.setattr(bench, "run_tracker", fake_tracker)
+    monkeypatch.setattr(bench, "frame_metrics", fake_metrics)
+
+    class Data:
+        name = "toy"
+
+    full = {"frames": [0, 1, 2], "F": F, "V": [V0, V0, V0], "binding": None}
+    sens = bench.bench_sensitivity({"toy": (Data(), full)}, None, seeds=(1, 2), sigma=1e-3,
+                                   log=lambda *a: None)
+    # one jittered start per seed, different from each other, of the asked size, reproducible
+    assert len(starts) == 2 and not np.array_equal(starts[0]["V"], starts[1]["V"])
+    for s, seed in zip(starts, (1, 2)):
+        assert np.std(s["V"] - V0) == pytest.approx(1e-3, rel=0.2)
+        assert s["V_prev"] is s["V"] and s["frame"] == 0
+        np.testing.assert_array_equal(s["V"], bench.jittered_start(V0, F, 0, seed, 1e-3)["V"])
+    rows = sens["captures"]["toy"]["rows"]
+    assert list(rows) == ["unjittered", "seed 1", "seed 2"]
+    assert rows["unjittered"]["drift_worst"] == 0.0 and rows["seed 1"]["drift_worst"] > 0
+    worst = [r["drift_worst"] for r in rows.values()]
+    assert sens["captures"]["toy"]["drift_worst_spread"] == pytest.approx(max(worst) - min(worst))
+    assert rows["seed 2"]["iou_min"] == pytest.approx(0.968)       # frame 0 left out
+    # the report shows the section with its spread
+    res = _results()
+    res["sensitivity"] = {**sens, "command": "./emc bench", "run": bench._run_info(1.0)}
+    text = bench.build_report(res)
+    assert "## Sensitivity to the frame-0 mesh" in text and "0.001 world units" in text
+    assert f"toy: worst-frame drift spread (largest minus smallest of the rows above) " \
+           f"{bench._pct(max(worst) - min(worst))}" in text

@@ -19,7 +19,10 @@ at frame 0 by :func:`~core.metrics.bind_to_surface`), surface distance, silhouet
 camera, self-intersecting face pairs, topology constancy, time per frame and per stage, peak
 memory. On one capture (``--ablation-capture``, default kimono) the tracker is also run with each
 force ablated and with Eq. (14) off, over the first ``--ablation-frames`` frames, and the paper's
-texture error is measured. The crossing capture gets the legs analysis. Issue 3's checks
+texture error is measured. The crossing capture gets the legs analysis. Every capture is
+also tracked with each of :data:`CAPTURE_VARIANTS`, and (``--sensitivity-captures``, default
+kimono and crossing) again from its frame-0 mesh jittered by a micrometre, once per
+:data:`JITTER_SEEDS`, for the spread under which differences are noise. Issue 3's checks
 (``tools/check_visual_hull.py`` on dome-lkB and dino, the sample's frame-0 mesh, hull speed) and
 the speed benchmark on the ``scale`` capture (when rendered) complete the report.
 
