@@ -215,6 +215,6 @@ def test_sensitivity_tracks_from_jittered_starts_and_reports_the_spread(monkeypa
     res = _results()
     res["sensitivity"] = {**sens, "command": "./emc bench", "run": bench._run_info(1.0)}
     text = bench.build_report(res)
-    assert "## Sensitivity to the frame-0 mesh" in text and "0.001 world units" in text
+    assert "## Sensitivity to the frame-0 mesh" in text and "standard deviation 0.001 world units" in text
     assert f"toy: worst-frame drift spread (largest minus smallest of the rows above) " \
            f"{bench._pct(max(worst) - min(worst))}" in text

@@ -653,7 +653,7 @@ def bench_sensitivity(runs: dict, settings, seeds=JITTER_SEEDS, sigma: float = J
     difference between two variants (or two commits) says nothing."""
     t0 = time.perf_counter()
     out = {}
-    for name, (data, full) in runs.items():
+    for data, full in runs.values():
         frames, F, V0 = full["frames"], full["F"], full["V"][0]
         rows = {}
         for seed in (None, *seeds):
@@ -1127,10 +1127,12 @@ def build_report(results: dict) -> str:
     if sens:
         L += ["## Sensitivity to the frame-0 mesh", "",
               f"Each capture tracked again from its frame-0 mesh with every vertex moved by "
-              f"Gaussian noise of {sens['sigma']:g} world units (per seed), scored against the same "
-              "binding as the capture sections. Tracking is deterministic on one machine, but the "
-              "deformation amplifies tiny differences: differences between variants, ablations or "
-              "commits smaller than this spread are noise.", "", _section_run(sens), ""]
+              f"Gaussian noise of standard deviation {sens['sigma']:g} world units (one draw per "
+              "seed), scored against the same binding as the capture sections. Tracking is "
+              "deterministic on one machine, but the deformation amplifies tiny differences: a "
+              "difference between variants, ablations or commits smaller than this spread cannot "
+              "be told from noise (and three seeds can only underestimate the spread).", "",
+              _section_run(sens), ""]
         L += sensitivity_table(sens) + [""]
     i3 = results.get("issue3")
     if i3:
