@@ -107,8 +107,8 @@ Two refinements of the contact response, off by default here and on for tracking
   pushing, being held and pushing again.
 
 ``collision_every = 0`` turns it off. When the starting mesh itself intersects (a user
-template, or a remeshed visual hull where two parts nearly touch), the pairs it starts with are
-tolerated and only new ones are held back, so no frame has more intersecting pairs than its
+template, say; the remeshed visual hull has no pair, :mod:`core.remesh`), the pairs it starts
+with are tolerated and only new ones are held back, so no frame has more intersecting pairs than its
 start (the result's ``contacts["tolerated_pairs"]`` counts them). Turning the guard off
 instead, as an earlier version did, let one such pair in a frame-0 mesh of the crossing
 capture grow to hundreds over the frames that followed.
@@ -448,8 +448,8 @@ class _ContactGuard:
         t0 = time.perf_counter()
         self.enabled = settings.collision_every > 0
         start = intersecting_pairs(V, F) if self.enabled else np.zeros((0, 2), np.int64)
-        # pairs that already intersect at the start (a user template, a remeshed hull where
-        # two parts nearly touch) are tolerated: only new pairs are held back
+        # pairs that already intersect at the start (a user template, say) are tolerated:
+        # only new pairs are held back
         self.tolerated = _pair_keys(start, len(F))
         if len(start):
             self.stats["tolerated_pairs"] = int(len(start))

@@ -601,17 +601,15 @@ def visual_hull_mesh(masks, rig: Rig, target_vertices: int | None = 20000, voxel
     F : (m, 3) int32
         Watertight, manifold, outward oriented.
     stats : dict, only with ``return_stats``
-        The remesher's (:func:`.remesh.isotropic_remesh`), with ``raw_vertices`` added; only
-        ``raw_vertices`` without remeshing.
+        The remesher's (:func:`.remesh.isotropic_remesh`); empty without remeshing.
     """
     vol = visual_hull(masks, rig, voxel_size=voxel_size, resolution=resolution,
                       tolerance=tolerance, bounds=bounds, frame=frame)
     V, F = hull_mesh(vol, min_component=min_component)
-    stats = {"raw_vertices": int(len(V))}
+    stats = {}
     if target_vertices is not None:
         from .remesh import isotropic_remesh
 
-        V, F, st = isotropic_remesh(V, F, target_vertices=target_vertices,
-                                    iterations=remesh_iterations, return_stats=True)
-        stats.update(st)
+        V, F, stats = isotropic_remesh(V, F, target_vertices=target_vertices,
+                                       iterations=remesh_iterations, return_stats=True)
     return (V, F, stats) if return_stats else (V, F)

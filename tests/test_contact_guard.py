@@ -56,8 +56,8 @@ def test_sheets_pushed_together_stop_at_contact_with_no_intersections():
 
 
 def test_pairs_the_start_has_are_tolerated_and_no_new_ones_are_let_in():
-    """A starting mesh that already intersects (a user template, a remeshed hull where two
-    parts nearly touch) keeps the guard on: its pairs are tolerated, new ones held back."""
+    """A starting mesh that already intersects (a user template, say) keeps the guard on: its
+    pairs are tolerated, new ones held back."""
     from elastic_mesh_capture.core.mesh import intersecting_pairs
 
     V, F, half = two_spheres(gap=-0.05)              # overlapping a little from the start
