@@ -37,10 +37,25 @@ __all__ = ["ClassifyError", "classify_motion", "fit_rigid", "rigidify", "stiffen
            "min_gradient_strength", "texture_significance", "surface_graph",
            "propagate_forces", "DEFAULT_STIFFEN_FACTOR"]
 
-#: Spring-constant multiplier inside a rigid cluster. 10x makes a cluster's springs an order of
-#: magnitude stiffer than the surroundings, enough that the other forces (each scaled to a
-#: largest magnitude of 1) bend it an order of magnitude less, without making the explicit
-#: integration of the smoothness force stiff (the step-size limit scales with 1/sqrt(k)).
+#: Spring-constant multiplier inside a rigid cluster (paper step 3.2). What it does depends on
+#: the normalisation of Eq. (1) (:mod:`core.forces`): F_i is divided by the 95th percentile of
+#: its own magnitudes, so once the clusters hold more than a few percent of the vertices their
+#: stiffened springs set that scale. A cluster's springs are then ``factor`` times stronger
+#: than the springs around it, but not stronger against the *other* forces; the springs outside
+#: the clusters are the ones that weaken against them. Measured ad hoc on the full-size
+#: captures (tracked from the same frame-0 meshes; worst-frame mean drift, % of the height; at
+#: 10 and the defaults: kimono-full 1.14, crossing-full 1.35):
+#:
+#: * ``stiffen=1`` (no stiffening): kimono-full 1.29 (worse by more than that capture's
+#:   0.04-point noise, BENCHMARKS.md "Sensitivity to the frame-0 mesh"), crossing-full 1.19
+#:   (better, but within its 0.24-point noise). The legs' edges strained less (crossing-full's
+#:   left leg: 2.2 % mean strain at frame 3 against 4.1 %).
+#: * F_i scaled by the unstiffened springs' force instead, so a cluster really is ``factor``
+#:   times stiffer against the other forces: at 10 the explicit integration of those springs
+#:   is too stiff for the step and they oscillate (left leg: 14 % mean strain at frame 3);
+#:   kimono-full 1.20, crossing-full 1.42. At 3: 1.23 and 1.25.
+#:
+#: So 10, normalised with the rest of F_i, stays.
 DEFAULT_STIFFEN_FACTOR = 10.0
 
 

@@ -64,6 +64,21 @@ neighbours through the neighbourhood averaging (at coarse scales the rigid fits,
 scales the mesh's edge graph). BENCHMARKS.md ("Motion flow", per capture) measures the flow's
 error against the ground truth's motion per body part with and without it.
 
+Tried and not adopted (ad hoc, at commit a4a5998, full-size captures). Scored per frame on
+the same tracked meshes of ``t`` (the tracker's defaults), the flow's mean tangential error
+against the ground truth's motion (% of the height, mean over the frames) fell when the
+registered points were the nearest points of the hull of ``t`` to the vertices (hull to hull,
+like with like, the vertices then moved by the hull's motion): crossing's legs 0.51 -> 0.44,
+its pelvis 0.26 -> 0.24, kimono's sleeves 0.73 -> 0.57; and further when the registration
+started from the mesh's last velocity ``q^t - q^{t-1}`` instead of zero: legs 0.40, pelvis
+0.16. Yet tracked with them (the worst frame's mean drift; 1.35 and 1.14 % with this
+module as it is), hull to hull gave 1.20 % on crossing-full (within that capture's noise)
+and 1.26 % on kimono-full (worse), both together 1.82 and 1.22 %, also with a drift dead
+zone of 1.5 instead of 3 edge lengths 1.86 % on crossing-full. A flow that is better frame by
+frame given the same mesh is not better inside the loop, where each frame's flow starts from
+the mesh the last ones left (the velocity repeats their errors). Registering onto a flow
+hull of 128 voxels instead of 64 left the error as it was (legs 0.52).
+
 Limits (measured in ``tests/test_motion_flow.py``): tangential motion is only observable
 where the surface has shape features at the scale of the motion; on a featureless patch it
 comes from the coarser scales (rigid / smooth extrapolation), so expect end-point errors of

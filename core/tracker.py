@@ -146,7 +146,11 @@ class TrackerSettings:
     # contact guard's sliding and releasing F_d on (flow damping 0.05 then): 2, 3 and 4 edge
     # lengths gave 1.35, 1.19 and 1.17 % worst-frame drift on crossing-full (its uniform legs
     # slide along the flow's error), 1.23, 1.25 and 1.27 % on kimono-full, 0.77 % each on the
-    # sample.
+    # sample. How much of that is the flow's error (ad hoc, crossing-full, from the same
+    # frame-0 mesh, at commit a4a5998): with the ground truth's motion of each vertex's bound
+    # point as the flow (an oracle), the worst-frame drift is 0.88 % with no dead zone but
+    # 1.87 % with 3 edge lengths; with the registration's flow and no dead zone it is 2.05 %
+    # (1.35 % with 3). A flow as good as the truth would need no dead zone; this one does.
     drift_dead_zone: float = 3.0
     # Motion-flow support (core.motion_flow, "Support"): vertices of the mesh at t farther than
     # this many voxels of the flow hull from the visual hull of t lie in its concavities and
