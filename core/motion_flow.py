@@ -73,8 +73,8 @@ its pelvis 0.26 -> 0.24, kimono's sleeves 0.73 -> 0.57; and further when the reg
 started from the mesh's last velocity ``q^t - q^{t-1}`` instead of zero: legs 0.40, pelvis
 0.16. Yet tracked with them (the worst frame's mean drift; 1.35 and 1.14 % with this
 module as it is), hull to hull gave 1.20 % on crossing-full (within that capture's noise)
-and 1.26 % on kimono-full (worse), both together 1.82 and 1.22 %, also with a drift dead
-zone of 1.5 instead of 3 edge lengths 1.86 % on crossing-full. A flow that is better frame by
+and 1.26 % on kimono-full (worse), both together 1.82 and 1.22 %, and both with a drift dead
+zone of 1.5 instead of 3 edge lengths 1.86 and 1.21 %. A flow that is better frame by
 frame given the same mesh is not better inside the loop, where each frame's flow starts from
 the mesh the last ones left (the velocity repeats their errors). Registering onto a flow
 hull of 128 voxels instead of 64 left the error as it was (legs 0.52).

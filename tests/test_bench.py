@@ -195,20 +195,35 @@ def test_sensitivity_tracks_from_jittered_starts_and_reports_the_spread(monkeypa
 
     class Data:
         name = "toy"
+        F_gt = "gt faces"
 
-    full = {"frames": [0, 1, 2], "F": F, "V": [V0, V0, V0], "binding": None}
+        def gt(self, f):
+            return ("gt", f)
+
+    class Binding:                      # ties every vertex to a point 0.05 off V0 (frame 0)
+        def points(self, G, F_gt):
+            assert G == ("gt", 0) and F_gt == "gt faces"
+            return V0 + 0.05
+
+    full = {"frames": [0, 1, 2], "F": F, "V": [V0, V0, V0], "binding": Binding()}
     sens = bench.bench_sensitivity({"toy": (Data(), full)}, None, seeds=(1, 2), sigma=1e-3,
                                    log=lambda *a: None)
     # one jittered start per seed, different from each other, of the asked size, reproducible
-    assert len(starts) == 2 and not np.array_equal(starts[0]["V"], starts[1]["V"])
+    assert len(starts) == 3 and not np.array_equal(starts[0]["V"], starts[1]["V"])
     for s, seed in zip(starts, (1, 2)):
         assert np.std(s["V"] - V0) == pytest.approx(1e-3, rel=0.2)
         assert s["V_prev"] is s["V"] and s["frame"] == 0
         np.testing.assert_array_equal(s["V"], bench.jittered_start(V0, F, 0, seed, 1e-3)["V"])
+    # then one from the frame-0 mesh moved onto the ground truth it is tied to
+    np.testing.assert_array_equal(starts[2]["V"], V0 + 0.05)
+    assert starts[2]["rest"] is starts[2]["V"] and starts[2]["frame"] == 0
     rows = sens["captures"]["toy"]["rows"]
-    assert list(rows) == ["unjittered", "seed 1", "seed 2"]
+    assert list(rows) == ["unjittered", "seed 1", "seed 2", bench.TRUTH_ROW]
     assert rows["unjittered"]["drift_worst"] == 0.0 and rows["seed 1"]["drift_worst"] > 0
-    worst = [r["drift_worst"] for r in rows.values()]
+    assert rows[bench.TRUTH_ROW]["drift_first"] == pytest.approx(50.0)
+    # the spread is the jitter's alone: the ground-truth start (far larger here) is left out
+    worst = [r["drift_worst"] for k, r in rows.items() if k != bench.TRUTH_ROW]
+    assert rows[bench.TRUTH_ROW]["drift_worst"] > 10 * max(worst)
     assert sens["captures"]["toy"]["drift_worst_spread"] == pytest.approx(max(worst) - min(worst))
     assert rows["seed 2"]["iou_min"] == pytest.approx(0.968)       # frame 0 left out
     # the report shows the section with its spread
@@ -216,5 +231,7 @@ def test_sensitivity_tracks_from_jittered_starts_and_reports_the_spread(monkeypa
     res["sensitivity"] = {**sens, "command": "./emc bench", "run": bench._run_info(1.0)}
     text = bench.build_report(res)
     assert "## Sensitivity to the frame-0 mesh" in text and "standard deviation 0.001 world units" in text
-    assert f"toy: worst-frame drift spread (largest minus smallest of the rows above) " \
-           f"{bench._pct(max(worst) - min(worst))}" in text
+    assert f"toy: worst-frame drift spread (largest minus smallest of the rows above, " \
+           f"*{bench.TRUTH_ROW}* left out) {bench._pct(max(worst) - min(worst))}" in text
+    assert (f"from a frame-0 mesh on the ground truth the worst frame drifts "
+            f"{bench._pct(rows[bench.TRUTH_ROW]['drift_worst'])}") in text

@@ -22,7 +22,9 @@ force ablated and with Eq. (14) off, over the first ``--ablation-frames`` frames
 texture error is measured. The crossing capture gets the legs analysis. Every capture is
 also tracked with each of :data:`CAPTURE_VARIANTS`, and (``--sensitivity-captures``, default
 kimono and crossing) again from its frame-0 mesh jittered by a micrometre, once per
-:data:`JITTER_SEEDS`, for the spread under which differences are noise. Issue 3's checks
+:data:`JITTER_SEEDS`, for the spread under which differences are noise, and once from its
+frame-0 mesh moved onto the ground truth, for what the tracker accumulates apart from the
+frame-0 reconstruction's error (``--skip-sensitivity`` skips both). Issue 3's checks
 (``tools/check_visual_hull.py`` on dome-lkB and dino, the sample's frame-0 mesh, hull speed) and
 the speed benchmark on the ``scale`` capture (when rendered) complete the report.
 
@@ -645,47 +647,79 @@ def jittered_start(V0, F, frame: int, seed: int, sigma: float = JITTER_SIGMA) ->
     return {"frame": int(frame), "V": V, "V_prev": V, "faces": F, "rest": V}
 
 
+def truth_start(data: CaptureData, full: dict) -> dict:
+    """A tracker resume state at the first frame: every vertex of the frame-0 mesh moved onto
+    the ground-truth point it is tied to (``full["binding"]``), so that the frame-0 mesh has no
+    error of its own. The move can make faces intersect where the mesh was far from the truth
+    (the contact guard tolerates the pairs a track starts with)."""
+    f0 = full["frames"][0]
+    P = full["binding"].points(data.gt(f0), data.F_gt)
+    return {"frame": int(f0), "V": P, "V_prev": P, "faces": full["F"], "rest": P}
+
+
+TRUTH_ROW = "on the ground truth"
+
+
 def bench_sensitivity(runs: dict, settings, seeds=JITTER_SEEDS, sigma: float = JITTER_SIGMA,
-                      log=print) -> dict:
+                      truth: bool = True, log=print) -> dict:
     """How much the headline figures move when the frame-0 mesh moves by ``sigma``: each
     capture of ``runs`` (name -> (data, run)) is tracked again from jittered copies of its
     frame-0 mesh, scored against the same binding. The spread is the noise floor under which a
-    difference between two variants (or two commits) says nothing."""
+    difference between two variants (or two commits) says nothing.
+
+    With ``truth``, each capture is also tracked from its frame-0 mesh moved onto the ground
+    truth (:func:`truth_start`; row :data:`TRUTH_ROW`, left out of the spread): what the
+    tracker accumulates by itself, apart from the error of the frame-0 reconstruction."""
     t0 = time.perf_counter()
     out = {}
     for data, full in runs.values():
         frames, F, V0 = full["frames"], full["F"], full["V"][0]
         rows = {}
-        for seed in (None, *seeds):
-            if seed is None:
+        starts = [(None, None), *((seed, None) for seed in seeds)] + ([(None, TRUTH_ROW)] if truth else [])
+        for seed, special in starts:
+            if seed is None and special is None:
                 Vs, err = full["V"], None
             else:
-                log(f"[sensitivity {data.name}] frame-0 mesh jittered, seed {seed}")
-                run = run_tracker(data, frames, settings,
-                                  resume=jittered_start(V0, F, frames[0], seed, sigma), log=log)
+                if special:
+                    log(f"[sensitivity {data.name}] frame-0 mesh on the ground truth")
+                    start = truth_start(data, full)
+                else:
+                    log(f"[sensitivity {data.name}] frame-0 mesh jittered, seed {seed}")
+                    start = jittered_start(V0, F, frames[0], seed, sigma)
+                run = run_tracker(data, frames, settings, resume=start, log=log)
                 Vs, err = run["V"], run["error"]
             pf = [frame_metrics(V, F, data, f, full["binding"], intersections=False)
                   for f, V in zip(frames, Vs)]
-            rows["unjittered" if seed is None else f"seed {seed}"] = {
+            rows[special or ("unjittered" if seed is None else f"seed {seed}")] = {
                 "seed": seed, "frames_done": len(Vs), "error": err,
+                "drift_first": float(pf[0]["drift_mean"]),
                 "drift_worst": float(max(d["drift_mean"] for d in pf)),
                 "drift_last": float(pf[-1]["drift_mean"]),
                 "iou_min": float(min(d["iou_min"] for d in pf[1:] or pf))}
-        worst = [r["drift_worst"] for r in rows.values()]
+        worst = [r["drift_worst"] for k, r in rows.items() if k != TRUTH_ROW]
         out[data.name] = {"rows": rows, "drift_worst_spread": float(max(worst) - min(worst))}
     return {"captures": out, "sigma": sigma, "seconds": time.perf_counter() - t0}
 
 
 def sensitivity_table(sens: dict) -> list[str]:
-    L = ["| capture | frame-0 mesh | worst-frame drift | last-frame drift | IoU min |",
-         "|---|---|---|---|---|"]
+    L = ["| capture | frame-0 mesh | frame-0 drift | worst-frame drift | last-frame drift | IoU min |",
+         "|---|---|---|---|---|---|"]
     for cap, c in sens["captures"].items():
         for name, r in c["rows"].items():
-            L.append(f"| {cap} | {name} | {_pct(r['drift_worst'])} | {_pct(r['drift_last'])} | "
-                     f"{_num(r['iou_min'], '{:.4f}')}"
+            L.append(f"| {cap} | {name} | {_pct(r.get('drift_first'))} | {_pct(r['drift_worst'])} | "
+                     f"{_pct(r['drift_last'])} | {_num(r['iou_min'], '{:.4f}')}"
                      + (" (stopped)" if isinstance(r.get("error"), str) else "") + " |")
-    L += [""] + [f"- {cap}: worst-frame drift spread (largest minus smallest of the rows above) "
-                 f"{_pct(c['drift_worst_spread'])} of the height" for cap, c in sens["captures"].items()]
+    L.append("")
+    for cap, c in sens["captures"].items():
+        L.append(f"- {cap}: worst-frame drift spread (largest minus smallest of the rows above, "
+                 f"*{TRUTH_ROW}* left out) {_pct(c['drift_worst_spread'])} of the height")
+        rows = c["rows"]
+        if TRUTH_ROW in rows and "unjittered" in rows:
+            a, b = rows["unjittered"], rows[TRUTH_ROW]
+            L.append(f"  - from a frame-0 mesh on the ground truth the worst frame drifts "
+                     f"{_pct(b['drift_worst'])} (last frame {_pct(b['drift_last'])}) against "
+                     f"{_pct(a['drift_worst'])} ({_pct(a['drift_last'])}) from the reconstructed "
+                     f"one, whose own frame-0 drift is {_pct(a.get('drift_first'))}")
     return L
 
 
@@ -1132,6 +1166,12 @@ def build_report(results: dict) -> str:
               "deterministic on one machine, but the deformation amplifies tiny differences: a "
               "difference between variants, ablations or commits smaller than this spread cannot "
               "be told from noise (and three seeds can only underestimate the spread).", "",
+              f"The row *{TRUTH_ROW}* starts instead from the frame-0 mesh with every vertex moved "
+              "onto the ground-truth point it is tied to: its frame-0 drift is zero, so what it "
+              "shows is what the tracker accumulates by itself, and the difference to the "
+              "unjittered row is the share of the frame-0 reconstruction's error (kimono's "
+              "sleeves, which the visual hull cannot carve). Moving the vertices can make faces "
+              "intersect where the mesh was far from the truth; the contact guard tolerates them.", "",
               _section_run(sens), ""]
         L += sensitivity_table(sens) + [""]
     i3 = results.get("issue3")
@@ -1316,7 +1356,8 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-variants", action="store_true",
                     help="skip the whole-capture variants (CAPTURE_VARIANTS: warm start, ...)")
     ap.add_argument("--skip-sensitivity", action="store_true",
-                    help="skip the tracks from jittered frame-0 meshes (JITTER_SEEDS)")
+                    help="skip the tracks from jittered frame-0 meshes (JITTER_SEEDS) and from "
+                         "the frame-0 mesh on the ground truth")
     ap.add_argument("--sensitivity-captures", default="kimono,crossing",
                     help="captures of the sensitivity section, among those benchmarked "
                          "(default kimono,crossing)")
