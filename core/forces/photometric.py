@@ -12,7 +12,15 @@ Choices (the paper leaves them open):
   (``cv2.remap``) in **RGB**. The same 3D points are sampled in every camera, so the patches
   correspond point for point, foreshortening included. The tangent frame is
   ``t1 = normalise(n x a)``, ``t2 = n x t1`` with ``a`` the world x axis (y if ``n`` is nearly
-  parallel to x); its rotation about ``n`` does not matter since all cameras share it.
+  parallel to x); its rotation about ``n`` does not matter among the cameras of one frame,
+  which share it. Between ``t`` and ``t+1`` it does where the surface turns about its normal
+  (a patch facing x on a limb that swings about x keeps its world-axis frame while the texture
+  under it turns). A frame attached to the surface instead (``t1`` towards a fixed neighbour
+  vertex, at ``t`` for the reference and at ``t+1`` for the patch) was tried ad hoc at commit
+  a4a5998: worst-frame mean drift 1.22 % on kimono-full against 1.14 % (worse by more than its
+  noise), 1.31 % against 1.35 % on crossing-full (within its noise). The frame then moves
+  with the vertex being placed and with its neighbour's errors, and the analytic gradient
+  below assumes a fixed frame.
 * **Normalisation** (``normalize="zncc"``, default): each patch has its per-channel mean removed
   and is divided by ``sqrt(mean square + eps^2)`` (``eps = 0.02``, i.e. 5 of 256 levels), so
   that gain and offset differences between cameras do not count as inconsistency and flat,
