@@ -1169,9 +1169,9 @@ def build_report(results: dict) -> str:
               f"The row *{TRUTH_ROW}* starts instead from the frame-0 mesh with every vertex moved "
               "onto the ground-truth point it is tied to: its frame-0 drift is zero, so what it "
               "shows is what the tracker accumulates by itself, and the difference to the "
-              "unjittered row is the share of the frame-0 reconstruction's error (kimono's "
-              "sleeves, which the visual hull cannot carve). Moving the vertices can make faces "
-              "intersect where the mesh was far from the truth; the contact guard tolerates them.", "",
+              "unjittered row is the share of the frame-0 reconstruction's error. Moving the "
+              "vertices can make faces intersect where the mesh was far from the truth; the "
+              "contact guard tolerates them.", "",
               _section_run(sens), ""]
         L += sensitivity_table(sens) + [""]
     i3 = results.get("issue3")
