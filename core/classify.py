@@ -43,8 +43,9 @@ __all__ = ["ClassifyError", "classify_motion", "fit_rigid", "rigidify", "stiffen
 #: stiffened springs set that scale. A cluster's springs are then ``factor`` times stronger
 #: than the springs around it, but not stronger against the *other* forces; the springs outside
 #: the clusters are the ones that weaken against them. Measured ad hoc on the full-size
-#: captures (tracked from the same frame-0 meshes; worst-frame mean drift, % of the height; at
-#: 10 and the defaults: kimono-full 1.14, crossing-full 1.35):
+#: captures (each track resumed from the same saved frame-0 mesh; worst-frame mean drift, % of
+#: the height; at 10 and the defaults: kimono-full 1.14, crossing-full 1.35, where BENCHMARKS.md's
+#: runs, which build the frame-0 mesh in the same process, give 1.12 and 1.35):
 #:
 #: * ``stiffen=1`` (no stiffening): kimono-full 1.29 (worse by more than that capture's
 #:   0.04-point noise, BENCHMARKS.md "Sensitivity to the frame-0 mesh"), crossing-full 1.19
