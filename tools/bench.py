@@ -674,23 +674,23 @@ def bench_sensitivity(runs: dict, settings, seeds=JITTER_SEEDS, sigma: float = J
     out = {}
     for data, full in runs.values():
         frames, F, V0 = full["frames"], full["F"], full["V"][0]
+        # (row, seed, what the log says, the resume state; None: the capture section's run)
+        plans = [("unjittered", None, None, None)]
+        plans += [(f"seed {seed}", seed, f"jittered, seed {seed}",
+                   lambda seed=seed: jittered_start(V0, F, frames[0], seed, sigma)) for seed in seeds]
+        if truth:
+            plans.append((TRUTH_ROW, None, TRUTH_ROW, lambda: truth_start(data, full)))
         rows = {}
-        starts = [(None, None), *((seed, None) for seed in seeds)] + ([(None, TRUTH_ROW)] if truth else [])
-        for seed, special in starts:
-            if seed is None and special is None:
+        for name, seed, said, start in plans:
+            if start is None:
                 Vs, err = full["V"], None
             else:
-                if special:
-                    log(f"[sensitivity {data.name}] frame-0 mesh on the ground truth")
-                    start = truth_start(data, full)
-                else:
-                    log(f"[sensitivity {data.name}] frame-0 mesh jittered, seed {seed}")
-                    start = jittered_start(V0, F, frames[0], seed, sigma)
-                run = run_tracker(data, frames, settings, resume=start, log=log)
+                log(f"[sensitivity {data.name}] frame-0 mesh {said}")
+                run = run_tracker(data, frames, settings, resume=start(), log=log)
                 Vs, err = run["V"], run["error"]
             pf = [frame_metrics(V, F, data, f, full["binding"], intersections=False)
                   for f, V in zip(frames, Vs)]
-            rows[special or ("unjittered" if seed is None else f"seed {seed}")] = {
+            rows[name] = {
                 "seed": seed, "frames_done": len(Vs), "error": err,
                 "drift_first": float(pf[0]["drift_mean"]),
                 "drift_worst": float(max(d["drift_mean"] for d in pf)),
