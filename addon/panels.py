@@ -160,6 +160,7 @@ class EMC_PT_initial_mesh(_Stage, bpy.types.Panel):
             col.prop(i, "hull_tolerance")
             col.prop(i, "volume")
         col.prop(i, "iterations")
+        col.prop(i, "normal_search")
         col.prop(i, "texture_size")
         reason = stages.initial_mesh_reason(context)
         op = _button(layout, reason, "emc.build_initial_mesh", 'MESH_ICOSPHERE',
@@ -227,6 +228,7 @@ class EMC_PT_track_settings(_Stage, bpy.types.Panel):
         col.prop(t, "flow_support")
         col.prop(t, "drift_normal")
         col.prop(t, "warm_start")
+        col.prop(t, "anchor_weight")
         col = layout.column(align=True)
         col.prop(t, "texture_propagation")
         sub = col.column(align=True)

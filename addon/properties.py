@@ -118,6 +118,13 @@ class EMC_PG_initial(bpy.types.PropertyGroup):
         description="Maximum iterations of the intra-frame deformation (F_e, F_s, F_i) that "
                     "fits the mesh to the first frame",
         default=60, min=1, soft_max=1000)
+    normal_search: FloatProperty(
+        name="Normal Search",
+        description="Before that deformation, search this many mean edge lengths along each "
+                    "vertex's normal for the most photo-consistent point (reaches surface the "
+                    "visual hull leaves an edge or more away, such as hanging sleeves); 0: the "
+                    "photometric gradient alone",
+        default=3.0, min=0.0, soft_max=6.0, precision=1)
     texture_size: IntProperty(
         name="Texture Size",
         description="Side in texels of the texture baked from the cameras (0: no texture)",
@@ -167,6 +174,13 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
         description="F_d's dead zone takes only its pull along the surface; the pull across "
                     "it (towards the hull) acts at every distance",
         default=True)
+    anchor_weight: FloatProperty(
+        name="First-Frame Textures",
+        description="Weight of the first frame's textures in the photometric consistency "
+                    "(an extension of the paper's Eq. 3, which compares each frame with the "
+                    "one before only): ties textured surface to where it was at the start, so "
+                    "errors do not pile up over the frames; 0 is the paper's model",
+        default=1.0, min=0.0, soft_max=4.0, precision=2)
     warm_start: BoolProperty(
         name="Start From Motion Flow",
         description="Start each frame's deformation at the motion flow's prediction instead of "
@@ -352,9 +366,10 @@ def tracker_settings(settings, root=None):
         initial_integrator=dataclasses.replace(defaults.initial_integrator,
                                                max_iterations=int(i.iterations)),
         vertices=int(i.vertices), hull_resolution=int(i.hull_resolution),
+        initial_search=_f(i.normal_search),
         hull_tolerance=int(i.hull_tolerance), flow_hull_resolution=int(t.flow_hull_resolution),
         flow_support=_f(t.flow_support), drift_normal=bool(t.drift_normal),
-        warm_start="flow" if t.warm_start else "none",
+        warm_start="flow" if t.warm_start else "none", anchor_weight=_f(t.anchor_weight),
         hull_bounds=volume_bounds(i.volume, root) if i.volume is not None else None,
         visibility_scale=_f(t.visibility_scale), classify_motion=bool(t.classify_motion),
         stiffen=_f(t.stiffen), texture_propagation=bool(t.texture_propagation),

@@ -115,6 +115,20 @@ class TrackerSettings:
     # BENCHMARKS.md (issue 3).
     initial_integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(
         max_iterations=60, energy_patience=4))
+    # Frame 0's deformation first searches along the normals (core.forces.photometric,
+    # "Search along the normal", as in [1]) within +- initial_search mean edge lengths in
+    # initial_search_steps steps on each side, then goes on with F_e's gradient, whose reach
+    # is only about half a patch. 0: the gradient alone. The visual hull leaves parts of the
+    # subject more than an edge inside it where no silhouette carves (kimono-full's sleeves,
+    # 0.83 edges on average along their normals), which the gradient alone never reaches.
+    # Measured ad hoc (frame-0 mean distance to the ground truth, % of the height; the
+    # gradient alone -> search then gradient): kimono-full 0.401 -> 0.178 (its sleeves
+    # 1.21 -> 0.35), crossing-full 0.096 -> 0.096, the sample 0.107 -> 0.112. The search
+    # alone, without the gradient after it, left the sample at 0.177 (it follows noise where
+    # E_e is flat); +- 2 edges reached kimono's sleeves less well (0.61 with the search alone
+    # against 0.38 with +- 3). BENCHMARKS.md's issue-3 section times frame 0.
+    initial_search: float = 3.0
+    initial_search_steps: int = 12
     vertices: int = 5000                 # frame-0 mesh vertex count (visual hull remeshed)
     hull_resolution: int = 96            # voxels along the hull's longest side
     hull_tolerance: int = 0              # cameras that may reject a hull voxel (bad masks)
@@ -182,8 +196,30 @@ class TrackerSettings:
     # 1.16 % / 0.9486 minimum IoU -> 1.15 % / 0.9631, crossing-full 1.25 % / 0.9629 -> 1.21 % /
     # 0.9664, legs apart at 6 of 6 fused frames either way.
     flow_damping: float = 0.5
+    # The first frame's textures in Eq. (3), an extension of the paper: its Eq. (3) compares
+    # t+1 with t only, so nothing ties a vertex to what it looked like at the start and every
+    # frame's error stays in the track (about 0.05 to 0.1 % of the height per frame on the
+    # benchmark captures). With anchor_weight > 0 the first frame's textures, sampled at the
+    # rest mesh (its visibility, its normals' tangent frames, the patch spacing of the mesh
+    # of t), join the C_v0 terms, each counted anchor_weight times; 0 is the paper's Eq. (3).
+    # The first frame's images stay in memory for the whole run.
+    # Measured ad hoc, tracking kimono-full and crossing-full from their frame-0 meshes of
+    # commit 2ec3d5f (before initial_search; worst-frame mean drift, %; the paper's form
+    # 1.135 / 1.353, noise about 0.04 / 0.24): weight 1 1.10 / 1.21 (1.07 / 1.08 with
+    # the rest mesh's patch spacing at every frame), 0.5 1.07 / 1.33, 2 1.09 / 1.19
+    # (both with the rest mesh's spacing). Kimono's body and skin improve, its sleeves (1.2 %
+    # off the ground truth at frame 0 then, their first-frame textures inconsistent) got
+    # worse; leaving out vertices whose first-frame E_e exceeds 1: 1.06 / 1.27. A tangent
+    # frame carried by each vertex's 1-ring rotation since the first frame (a patch that
+    # turned compares with its texture unturned) did no better: 1.09 / 1.22. From the
+    # frame-0 mesh of initial_search (below), kimono-full 1.075 -> 0.971 with weight 1.
+    # BENCHMARKS.md's whole-capture variant "the paper's Eq. (3)" measures it with the other
+    # defaults.
+    anchor_weight: float = 1.0
 
     def __post_init__(self):
+        if not self.anchor_weight >= 0:
+            raise ValueError(f"anchor_weight={self.anchor_weight!r}: expected a weight >= 0")
         if self.warm_start not in WARM_STARTS:
             raise ValueError(f"warm_start={self.warm_start!r}: expected one of "
                              f"{', '.join(WARM_STARTS)}")
@@ -222,6 +258,28 @@ class _State:
     frame: Frame | None       # observations at t (None after a resume until re-read)
     frame_number: int
     hull: tuple | None = None  # the flow hull (V, F) of t when it was carved for the last frame
+    anchor: "_FirstFrameTextures | None" = None   # see TrackerSettings.anchor_weight
+
+
+class _FirstFrameTextures:
+    """The textures of the first frame at the rest mesh (``anchor_weight``): Eq. (3)'s C_v0
+    terms as :func:`core.forces.photometric.reference_textures` samples them, over the first
+    frame's images and visibility, weighted by ``weight``. Re-sampled when the patch spacing
+    (the mesh of t's mean edge length) changes, so that they and the patches at t+1 sample
+    the same grid."""
+
+    def __init__(self, rest, F, frame: Frame, weight: float, visibility_scale: float):
+        self.rest, self.F, self.frame, self.weight = rest, F, frame, float(weight)
+        self.normals = vertex_normals(rest, F)
+        self.visible = _visibility(rest, F, frame, visibility_scale)
+        self._cached = (None, None)
+
+    def __call__(self, edge_length: float) -> _pe.TextureStats:
+        if self._cached[0] != edge_length:
+            st = _pe.reference_textures(self.rest, self.normals, self.frame.views, self.visible,
+                                        edge_length)
+            self._cached = (edge_length, st.scaled(self.weight))
+        return self._cached[1]
 
 
 def _frame_iou(V, F, frame: Frame, supersample: int) -> dict:
@@ -270,22 +328,13 @@ def _initial_state(frame: Frame, settings: TrackerSettings, template=None):
         except HullError as e:
             raise TrackError(f"frame {frame.number}: visual hull failed: {e}", frame.number) from e
         t_hull = time.perf_counter() - t0
-        V, F, diag = initial_mesh(Vh, Fh, frame, weights=ForceWeights.intra_frame(
-            settings.weights.alpha, settings.weights.beta, settings.weights.gamma),
-            iterations=settings.initial_integrator.max_iterations,
-            settings=settings.initial_integrator,
-            visibility={"scale": settings.visibility_scale})
+        V, F, diag, diag_search = _intra_frame(initial_mesh, Vh, Fh, frame, settings)
     else:
         Vt, Ft = template
         t_hull = 0.0
         hull_stats = None
-        V, F, diag = fit_template(np.asarray(Vt, np.float64), np.asarray(Ft, np.int32), frame,
-                                  weights=ForceWeights.intra_frame(
-                                      settings.weights.alpha, settings.weights.beta,
-                                      settings.weights.gamma),
-                                  iterations=settings.initial_integrator.max_iterations,
-                                  settings=settings.initial_integrator,
-                                  visibility={"scale": settings.visibility_scale})
+        V, F, diag, diag_search = _intra_frame(fit_template, np.asarray(Vt, np.float64),
+                                               np.asarray(Ft, np.int32), frame, settings)
     d = {"frame": int(frame.number), "stage": "initial",
          "source": "template" if template is not None else "visual_hull",
          "vertices": int(len(V)), "faces": int(len(F)),
@@ -297,9 +346,31 @@ def _initial_state(frame: Frame, settings: TrackerSettings, template=None):
     for k in ("iterations", "converged", "stopped_by", "best_iteration", "force_means", "E_e_mean"):
         if k in diag:
             d[k] = diag[k]
+    if diag_search is not None:
+        d["search"] = {k: diag_search[k] for k in ("iterations", "stopped_by", "E_e_mean")}
     d["silhouette_iou"] = _frame_iou(V, F, frame, settings.iou_supersample)
     d["self_intersections"] = int(self_intersection_count(V, F))
     return np.asarray(V, np.float64), np.asarray(F, np.int32), d
+
+
+def _intra_frame(first, V, F, frame: Frame, settings: TrackerSettings):
+    """The intra-frame deformation of frame 0 from ``(V, F)`` (``first`` is
+    :func:`core.initial_mesh.initial_mesh` or ``fit_template``): with ``initial_search`` a
+    first pass whose F_e is the search along the normal, then the pass with F_e's gradient.
+    Returns ``(V, F, diagnostics, diagnostics of the search pass or None)``."""
+    w = settings.weights
+    kw = dict(weights=ForceWeights.intra_frame(w.alpha, w.beta, w.gamma),
+              iterations=settings.initial_integrator.max_iterations,
+              settings=settings.initial_integrator,
+              visibility={"scale": settings.visibility_scale})
+    diag_search = None
+    if settings.initial_search > 0 and w.alpha:
+        V, F, diag_search = first(V, F, frame, photometric={
+            "gradient": "search", "search_range": settings.initial_search,
+            "search_steps": settings.initial_search_steps}, **kw)
+        first = fit_template
+    V, F, diag = first(V, F, frame, **kw)
+    return V, F, diag, diag_search
 
 
 def _gradient_strength(V, views, visible) -> np.ndarray:
@@ -417,10 +488,14 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
         """The C_v0 textures at t and the texture classification's leader (Eq. (13), (14))."""
         ts = time.perf_counter()
         reference, leader = None, None
+        if w.alpha and state.frame is None and state.anchor is not None:
+            reference = state.anchor(e)         # resumed, and t could not be re-read
         if w.alpha and state.frame is not None:
             vis_t = _visibility(V_t, F, state.frame, settings.visibility_scale)
             reference = _pe.reference_textures(V_t, vertex_normals(V_t, F), state.frame.views,
                                                vis_t, e)
+            if state.anchor is not None:
+                reference = reference.combined(state.anchor(e))
             if settings.texture_propagation:
                 leader = _TextureLeader(F, V_t, state.frame, vis_t, frame, settings, e)
         stages["reference"] = time.perf_counter() - ts
@@ -458,6 +533,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
             "flow_supported": support_info,
             "warm_start_held": held,
             "textured_vertices": int(leader.counts[-1]) if leader is not None and leader.counts else 0,
+            "first_frame_textured": (int(np.count_nonzero(state.anchor(e).count))
+                                     if state.anchor is not None and w.alpha else 0),
             "repulsion_pairs": int(res.extras.get("repulsion_pairs", 0) or 0),
             "contact_guard": res.contacts,
             "cameras": [c.name for c in frame.cameras],
@@ -607,6 +684,19 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
                         log(f"frame {resume['frame']}: not re-read for resuming ({e}); "
                             "its textures are skipped for the next frame")
         springs0 = springs_for_mesh(state.rest, F)
+        anchor = None
+        if settings.anchor_weight > 0 and settings.weights.alpha and todo:
+            try:
+                f0 = first if resume is None else get_frame(frames[0])
+                anchor = _FirstFrameTextures(state.rest, F, f0, settings.anchor_weight,
+                                             settings.visibility_scale)
+            except Exception as e:
+                if resume is None:
+                    raise
+                if log:
+                    log(f"frame {frames[0]}: not re-read for resuming ({e}); the first "
+                        "frame's textures (anchor_weight) are left out of the frames to come")
+        state.anchor = anchor
         for f in todo:
             if cancel is not None and cancel.is_set():
                 return
@@ -618,7 +708,7 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
             res.diagnostics["read_ahead_seconds"] = read_seconds
             if cancel is not None and cancel.is_set():
                 return
-            state = _State(F, state.rest, res.V, state.V, frame, f, res.flow_hull)
+            state = _State(F, state.rest, res.V, state.V, frame, f, res.flow_hull, anchor)
             yield res
 
 

@@ -254,6 +254,64 @@ def test_photometric_points_inward_from_inflated_sphere(scene, sphere3):
     assert E_ref[1] < E_ref[0]
 
 
+def test_first_frame_textures_pull_a_slid_surface_back(scene, sphere3):
+    """TrackerSettings.anchor_weight: a mesh that slid over the (still) sphere between the
+    first frame and t agrees with its own textures of t wherever it sits, so Eq. (3) alone
+    has no tangential pull; the first frame's textures, sampled where the vertices were,
+    pull them back along the surface."""
+    from scipy.spatial.transform import Rotation
+
+    from elastic_mesh_capture.core.forces.photometric import reference_textures
+
+    V0, F = sphere3
+    e = float(np.linalg.norm(V0[edges(F)[:, 1]] - V0[edges(F)[:, 0]], axis=1).mean())
+    V = V0 @ Rotation.from_rotvec([0.0, 0.0, 0.03]).as_matrix().T     # slid ~0.3 edges about z
+    N0, N = vertex_normals(V0, F), vertex_normals(V, F)
+    vis0, vis = visible_vertices(V0, F, scene.cameras), visible_vertices(V, F, scene.cameras)
+    ref_t = reference_textures(V, N, scene.views, vis, e)
+    first = reference_textures(V0, N0, scene.views, vis0, e)
+    back = -np.cross([0.0, 0.0, 1.0], V)                             # towards V0, along the surface
+    back /= np.maximum(np.linalg.norm(back, axis=1, keepdims=True), 1e-12)
+    band = np.abs(V[:, 2]) < 0.6                                      # where the slide is large
+    F_t, _ = photometric_force(V, N, scene.views, vis, e, reference=ref_t)
+    F_a, _ = photometric_force(V, N, scene.views, vis, e, reference=ref_t.combined(first))
+    pull_t = np.einsum("ij,ij->i", F_t, back)[band]
+    pull_a = np.einsum("ij,ij->i", F_a, back)[band]
+    assert np.mean(pull_a > 0) > 0.8
+    assert np.median(pull_a) > 5 * np.abs(np.median(pull_t))
+    # counting the first frame's textures twice doubles their share of Eq. (3)
+    two = first.scaled(2.0)
+    np.testing.assert_allclose(two.count, 2 * first.count)
+    both = first.combined(first)
+    np.testing.assert_allclose(ref_t.energy(two), ref_t.energy(both))
+
+
+def test_normal_search_finds_the_surface_an_edge_away(scene, sphere3):
+    """gradient="search" (the frame-0 deformation's first pass): on a sphere 0.85 times too
+    small (one edge inside) the offset along the normal is the true one to a fraction of the
+    search's step, wherever it acts; a camera whose patch reaches the background at some
+    offset is left out at all of them, so where every camera does (a sphere too big, searched
+    three edges out) nothing moves."""
+    V0, F = sphere3
+    e = float(np.linalg.norm(V0[edges(F)[:, 1]] - V0[edges(F)[:, 0]], axis=1).mean())
+    N = vertex_normals(V0, F)
+    vis = visible_vertices(V0, F, scene.cameras)
+    move, E = photometric_force(0.85 * V0, N, scene.views, vis, e, gradient="search",
+                                search_range=2.0, search_steps=8)
+    along = np.einsum("ij,ij->i", move, N)
+    on = np.linalg.norm(move, axis=1) > 0
+    assert on.mean() > 0.3
+    assert np.allclose(np.linalg.norm(np.cross(move, N), axis=1), 0, atol=1e-12)   # along n
+    err = np.abs(along[on] - 0.15)                                   # 0.15 outwards to radius 1
+    assert np.median(err) < 0.1 * e and err.max() < 0.5 * e
+    assert E.shape == (len(V0),) and np.all(E >= 0)
+    far, _ = photometric_force(1.15 * V0, N, scene.views, vis, e, gradient="search",
+                               search_range=3.0)
+    assert not far.any()
+    with pytest.raises(ValueError, match="search_steps >= 1"):
+        photometric_force(V0, N, scene.views, vis, e, gradient="search", search_steps=0)
+
+
 def test_photometric_rejects_bad_visibility(scene, sphere3):
     V, F = sphere3
     with pytest.raises(ValueError, match="visibility has shape"):

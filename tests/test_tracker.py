@@ -123,6 +123,64 @@ def test_warm_start_begins_the_frame_at_the_flow_prediction(capture):
     assert err["flow"] < 0.3 < err["none"], err
 
 
+def test_first_frame_textures_join_eq3_and_survive_a_resume(capture, tmp_path):
+    """anchor_weight > 0 (the default): every tracked frame also compares with the first frame's textures
+    (diagnostics ``first_frame_textured``), which changes the track; a resumed run samples
+    them again and ends where an uninterrupted one does. When the first frame cannot be read
+    for the resume, the log says so and the frames are tracked without them."""
+    loader = FrameLoader(capture)
+    plain = list(tracker.track(loader.frame, [0, 1, 2], _settings(anchor_weight=0.0)))
+    anchored = list(tracker.track(loader.frame, [0, 1, 2], _settings()))
+    assert tracker.TrackerSettings().anchor_weight == 1.0
+    assert all(r.diagnostics["first_frame_textured"] == 0 for r in plain[1:])
+    n = len(anchored[0].V)
+    assert all(0.3 * n < r.diagnostics["first_frame_textured"] <= n for r in anchored[1:])
+    assert np.abs(plain[2].V - anchored[2].V).max() > 1e-3
+    # interrupted after frame 1, then resumed
+    out = tmp_path / "track.npz"
+    cancel = threading.Event()
+    tracker.run(loader.frame, [0, 1, 2], out, _settings(anchor_weight=1.0), cancel=cancel,
+                progress=lambda done, total, res: res.frame == 1 and cancel.set())
+    info = tracker.run(loader.frame, [0, 1, 2], out, _settings(anchor_weight=1.0))
+    assert info["resumed_from"] == 1 and info["complete"]
+    tr = track_io.load_track(out)
+    np.testing.assert_allclose(tr.vertices[2], anchored[2].V, atol=1e-6)
+
+    def no_first_frame(number):
+        if number == 0:
+            raise FileNotFoundError("images/cam0/0000.png is gone")
+        return loader.frame(number)
+
+    resume = {"frame": 1, "V": anchored[1].V, "V_prev": anchored[0].V, "rest": anchored[0].V,
+              "faces": anchored[0].faces}
+    logs = []
+    res = list(tracker.track(no_first_frame, [0, 1, 2], _settings(anchor_weight=1.0),
+                             resume=resume, log=logs.append))
+    assert [r.frame for r in res] == [2] and res[0].diagnostics["first_frame_textured"] == 0
+    assert any("frame 0" in m and "0000.png is gone" in m and "anchor_weight" in m for m in logs)
+
+
+def test_frame_zero_searches_along_the_normals_before_the_gradient(capture):
+    """initial_search (default 3 edges): frame 0's deformation runs a pass whose F_e is the
+    search along the normal, then the gradient's pass from where it ended; 0 leaves only the
+    gradient's."""
+    frame = FrameLoader(capture).frame(0)
+    V, F, d = tracker.initial_state(frame, _settings())
+    assert tracker.TrackerSettings().initial_search == 3.0
+    assert d["search"]["iterations"] >= 1 and d["iterations"] >= 1
+    V1, F1, d1 = tracker.initial_state(frame, _settings(initial_search=0.0))
+    assert "search" not in d1 and np.array_equal(F, F1)
+    assert np.abs(V - V1).max() > 1e-4          # the search pass changed where it ended
+    for Vx in (V, V1):
+        radius = np.linalg.norm(Vx - sphere_center(0), axis=1)
+        assert abs(np.median(radius) / RADIUS - 1) < 0.06
+
+
+def test_a_negative_first_frame_texture_weight_is_an_error():
+    with pytest.raises(ValueError, match="anchor_weight=-1"):
+        tracker.TrackerSettings(anchor_weight=-1.0)
+
+
 def test_an_unknown_warm_start_is_an_error_naming_the_choices():
     with pytest.raises(ValueError, match="none, flow"):
         tracker.TrackerSettings(warm_start="inertia")

@@ -579,6 +579,7 @@ CAPTURE_VARIANTS = {
     "contact guard without sliding or releasing": ["integrator.collision_slide=0",
                                                    "integrator.collision_release="],
     "drift dead zone 2": ["drift_dead_zone=2"],
+    "the paper's Eq. (3): no first-frame textures": ["anchor_weight=0"],
 }
 
 
@@ -760,7 +761,8 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
     from elastic_mesh_capture.core.capture import Rig
     from elastic_mesh_capture.core.forces.photometric import photometric_energy
     from elastic_mesh_capture.core.initial_mesh import initial_mesh
-    from elastic_mesh_capture.core.forces import ForceWeights, Frame, View
+    from elastic_mesh_capture.core.forces import Frame, View
+    from elastic_mesh_capture.core.tracker import _intra_frame
     from elastic_mesh_capture.core.mesh import edge_lengths, vertex_normals
     from elastic_mesh_capture.core.metrics import surface_distance
     from elastic_mesh_capture.core.visibility import visible_vertices
@@ -788,6 +790,9 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
                 settings.initial_integrator, max_iterations=its, energy_patience=0))
             Vi, Fi, _ = initial_state(fr, st_fixed)
             fixed.append((f"frame-0 mesh ({its} iterations, no energy rule)", (Vi, Fi)))
+        # the search along the normal before the gradient (TrackerSettings.initial_search)
+        Vi, Fi, _ = initial_state(fr, dataclasses.replace(settings, initial_search=0.0))
+        fixed.append(("frame-0 mesh (the gradient alone: `initial_search=0`)", (Vi, Fi)))
         d0 = sample_run["diagnostics"][0]
         meshes = (("raw visual hull", (Vh, Fh)),
                   (f"frame-0 mesh (default: energy rule, {d0.get('iterations')} iterations, "
@@ -830,10 +835,8 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
             # are part of the cost
             fresh = Frame(dome.number, [View(v.camera, v.image, v.mask) for v in dome.views])
             Vh, Fh = visual_hull_mesh(masks, rig, target_vertices=20000, resolution=100)
-            return initial_mesh(Vh, Fh, fresh, weights=ForceWeights.intra_frame(),
-                                iterations=settings.initial_integrator.max_iterations,
-                                settings=settings.initial_integrator,
-                                visibility={"scale": settings.visibility_scale})
+            # the tracker's frame-0 deformation (its search pass included)
+            return _intra_frame(initial_mesh, Vh, Fh, fresh, settings)
 
         t_init, ts_init, res = _median_time(hull_and_initial, args.repeat_heavy)
         out["speed"] = {"hull_1pct_seconds": t_hull, "hull_runs": ts_hull,
@@ -842,6 +845,7 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
                         "initial_vertices": int(len(res[0])), "cameras": len(rig),
                         "initial_iterations": res[2].get("iterations"),
                         "initial_stopped_by": res[2].get("stopped_by"),
+                        "initial_search_iterations": (res[3] or {}).get("iterations"),
                         "resolution": [rig[0].width, rig[0].height]}
     out["seconds"] = time.perf_counter() - t0
     return out
@@ -1204,7 +1208,9 @@ def build_report(results: dict) -> str:
                   f"(runs {', '.join(f'{t:.2f}' for t in sp['hull_runs'])}) -> "
                   f"**{'PASS' if sp['hull_1pct_seconds'] < 2 else 'FAIL'}** (< 2 s)",
                   f"- visual hull + remesh + initial mesh at {sp['initial_vertices']} vertices "
-                  f"({sp.get('initial_iterations')} iterations, stopped by {sp.get('initial_stopped_by')}): "
+                  + (f"(the search along the normal {sp['initial_search_iterations']} iterations, then "
+                     if sp.get("initial_search_iterations") is not None else "(")
+                  + f"{sp.get('initial_iterations')} iterations, stopped by {sp.get('initial_stopped_by')}): "
                   f"{sp['hull_initial_seconds']:.1f} s (runs {', '.join(f'{t:.1f}' for t in sp['hull_initial_runs'])}) -> "
                   f"**{'PASS' if sp['hull_initial_seconds'] < 10 else 'FAIL'}** (< 10 s)", ""]
         if "check_visual_hull" in i3:

@@ -229,14 +229,17 @@ def part_b(n_frames, vertex_counts):
         V, F = visual_hull_mesh(masks, rig, target_vertices=nv, resolution=settings.hull_resolution)
         if loader is None:
             V = _snap(V, 0)
-        state = _tr._State(F, V.copy(), V, V.copy(), frames[0], frames[0].number)
+        anchor = (_tr._FirstFrameTextures(V, F, frames[0], settings.anchor_weight,
+                                          settings.visibility_scale)
+                  if settings.anchor_weight > 0 else None)      # as core.tracker.track does
+        state = _tr._State(F, V.copy(), V, V.copy(), frames[0], frames[0].number, anchor=anchor)
         springs0 = springs_for_mesh(V, F)
         diags, cpu = [], []
         for fr in frames[1:]:
             c0 = time.process_time()
             res = _tr.track_frame(state, fr, settings, springs0)
             cpu.append(time.process_time() - c0)
-            state = _tr._State(F, state.rest, res.V, state.V, fr, fr.number)
+            state = _tr._State(F, state.rest, res.V, state.V, fr, fr.number, anchor=anchor)
             diags.append(res.diagnostics)
         secs = [d["seconds"] for d in diags]
         its = [d["iterations"] for d in diags]

@@ -61,6 +61,15 @@ Choices (the paper leaves them open):
   > 0.95 of the vertices within 90 degrees). One patch sampling per (vertex, camera) pair
   instead of three (normal) or seven (with tangents): 2.4x faster on 41k vertices and 15
   cameras with tangents. ``gradient="fd"`` keeps the finite differences.
+* **Search along the normal** (``gradient="search"``), as in [1]: E_e is evaluated at
+  ``2 search_steps + 1`` offsets spread evenly over ``+- search_range`` mean edge lengths
+  along the normal (default 3 edges in steps of a quarter edge), and the force is the offset
+  to the lowest, refined to a fraction of a step by the parabola through it and its two
+  neighbours (zero where no offset is lower than the vertex itself). Unlike the gradient,
+  whose reach is about the patch's half width, it finds a surface an edge or more away; its
+  minimum is only as precise as the step and it follows noise where E_e is flat, so the
+  tracker uses it only to start the frame-0 deformation, which the gradient then finishes
+  (:class:`core.tracker.TrackerSettings` ``initial_search``).
 * **Cost** (finite differences): E_e is accumulated camera by camera from running sums (``N``, ``sum p``,
   ``sum |p|^2``; ``E = mean |p|^2 - |mean p|^2``), so memory is O(n) and one call costs three
   patch samplings per visible (vertex, camera) pair.
@@ -114,6 +123,16 @@ class TextureStats:
     @classmethod
     def zeros(cls, n: int, D: int) -> "TextureStats":
         return cls(np.zeros(n), np.zeros((n, D)), np.zeros(n))
+
+    def scaled(self, weight: float) -> "TextureStats":
+        """These textures, each counted ``weight`` times."""
+        w = float(weight)
+        return TextureStats(self.count * w, self.sum * w, self.sumsq * w)
+
+    def combined(self, other: "TextureStats") -> "TextureStats":
+        """The textures of both (per vertex)."""
+        return TextureStats(self.count + other.count, self.sum + other.sum,
+                            self.sumsq + other.sumsq)
 
     def energy(self, other: "TextureStats | None" = None) -> np.ndarray:
         """E_e (n,) of these textures (plus ``other``'s): mean squared distance to the mean;
@@ -502,6 +521,41 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     return E, grad
 
 
+def _normal_search(V, normals, views, visible, edge_length, reference, size, spacing,
+                   normalize, min_cos, search_range, search_steps):
+    """The search along the normal (``gradient="search"``, see the module docstring): the
+    offset (n, 3) to the lowest E_e among ``2 search_steps + 1`` offsets within
+    ``+- search_range`` edge lengths, refined by a parabola; E_e (n,) at the vertex."""
+    k = int(search_steps)
+    if k < 1 or not search_range > 0:
+        raise ForceInputError(f"normal search needs search_steps >= 1 and search_range > 0, "
+                              f"got {search_steps} and {search_range}")
+    normals = np.asarray(normals, np.float64)
+    offs = np.linspace(-1.0, 1.0, 2 * k + 1) * float(search_range) * edge_length
+    # every offset with the same cameras, so that the energies compare: a camera counts for
+    # the vertex only where its patch is inside the image and has contrast at every offset
+    # (one that reaches the background at some offset is left out at all of them)
+    stats = _accumulate(V, normals, views, visible, spacing * edge_length, size, offs,
+                        normalize, min_cos)
+    E = np.stack([st.energy(reference) for st in stats], axis=1)          # (n, 2k + 1)
+    n_tex = stats[0].count + (reference.count if reference is not None else 0.0)
+    E[n_tex < 2] = np.inf
+    rows = np.arange(len(E))
+    best = np.argmin(E, axis=1)
+    E0, Emin = E[:, k], E[rows, best]
+    # sub-step: the vertex of the parabola through the lowest offset and its neighbours
+    b = np.clip(best, 1, 2 * k - 1)
+    em, ep = E[rows, b - 1], E[rows, b + 1]
+    fit = (best == b) & np.isfinite(em) & np.isfinite(ep) & np.isfinite(Emin)
+    em, ep, ec = (np.where(fit, x, 0.0) for x in (em, ep, Emin))
+    curv = em - 2.0 * ec + ep
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(fit & (curv > 0), 0.5 * (em - ep) / curv, 0.0)
+    move = offs[best] + np.clip(frac, -0.5, 0.5) * (offs[1] - offs[0])
+    move = np.where(np.isfinite(Emin) & (Emin < E0), move, 0.0)
+    return move[:, None] * normals, np.where(np.isfinite(E0), E0, 0.0)
+
+
 def reference_textures(V0, normals0, views0: Sequence[View], visible0, edge_length: float,
                        size: int = 3, spacing: float = 0.5, normalize: str = "zncc",
                        min_cos: float | None = 0.3) -> TextureStats:
@@ -525,7 +579,8 @@ def photometric_energy(V, normals, views: Sequence[View], visible, edge_length: 
 def photometric_force(V, normals, views: Sequence[View], visible, edge_length: float,
                       reference: TextureStats | None = None, size: int = 3, spacing: float = 0.5,
                       delta: float = 0.25, normalize: str = "zncc", min_cos: float | None = 0.3,
-                      tangential: bool = True, gradient: str | None = None):
+                      tangential: bool = True, gradient: str | None = None,
+                      search_range: float = 3.0, search_steps: int = 12):
     """Eq. (2): ``F_e = -grad E_e``, by central differences (see the module docstring).
 
     Parameters
@@ -551,20 +606,29 @@ def photometric_force(V, normals, views: Sequence[View], visible, edge_length: f
         Grazing-view threshold (see the module docstring); None keeps every visible camera.
     tangential : bool
         Also differentiate along the tangent plane when ``reference`` is given.
-    gradient : {"analytic", "fd"}, optional
+    gradient : {"analytic", "fd", "search"}, optional
         Default :data:`DEFAULT_GRADIENT` (``"analytic"``): the chain rule through the image derivatives, the projection
         and the normalisation, with one patch sampling per (vertex, camera) pair (see the
         module docstring); ``"fd"``: central differences with step ``delta`` (three or seven
-        samplings per pair).
+        samplings per pair); ``"search"``: the search along the normal of [1] (module
+        docstring), ``2 search_steps + 1`` samplings per pair.
+    search_range, search_steps : float, int
+        The search's reach along each side of the normal (mean edge lengths) and its steps
+        on each side.
 
     Returns
     -------
     F : (n, 3) float64
-        ``-grad E_e`` (normal component only without a reference), energy per world unit.
+        ``-grad E_e`` (normal component only without a reference), energy per world unit;
+        with ``gradient="search"`` the offset along the normal to the lowest E_e found
+        (world units).
     E : (n,) float64
         E_e at the current positions.
     """
     gradient = DEFAULT_GRADIENT if gradient is None else gradient
+    if gradient == "search":
+        return _normal_search(V, normals, views, visible, edge_length, reference, size, spacing,
+                              normalize, min_cos, search_range, search_steps)
     if gradient not in ("analytic", "fd"):
         raise ForceInputError(f"gradient must be 'analytic' or 'fd', got {gradient!r}")
     if normalize not in ("zncc", "none"):
