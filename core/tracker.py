@@ -1,8 +1,9 @@
 """The heterogeneous deformation model (paper Sec. 2.4): the frame-to-frame tracking loop.
 
 For frame ``t = first`` the initial elastic mesh is built (:mod:`core.initial_mesh`: the visual
-hull deformed by F_e, F_s and F_i, or a given template fitted the same way). Then for every
-following frame ``t+1``:
+hull deformed by F_e, F_s and F_i, or a given template fitted the same way; choice: a first
+pass whose F_e searches along the normals, ``TrackerSettings.initial_search``, then the pass
+with F_e's gradient). Then for every following frame ``t+1``:
 
 2. *Motion vectors.* The visual hull of ``t+1`` is carved (:mod:`core.visual_hull`) and the mesh
    vertices at ``t`` are registered onto its vertices (:func:`core.motion_flow.motion_flow`),
@@ -29,6 +30,9 @@ Choices the paper leaves open, made here (and measured in BENCHMARKS.md):
   state.
 * The C_v0 textures of Eq. (3) are sampled once per frame at the mesh of ``t`` in the images of
   ``t`` (:func:`core.forces.photometric.reference_textures`).
+* An extension, not a choice the paper leaves: the first frame's textures, sampled at the
+  initial elastic mesh, join the C_v0 terms (``TrackerSettings.anchor_weight``; 0 is the
+  paper's Eq. (3)), so that textured surface is pulled back to where it started.
 * ``T`` of Eq. (13) is ``texture_threshold`` in the units of :attr:`core.forces.View.gradient`
   (grey levels in [0, 1] per pixel); the neighbourhood of Eq. (14) extends
   ``propagation_radius`` mean edge lengths and D_g is measured in mean edge lengths.

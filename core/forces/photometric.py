@@ -75,7 +75,8 @@ Choices (the paper leaves them open):
   patch samplings per visible (vertex, camera) pair.
 * The textures at ``t`` (``p_{v0,c}`` at the fixed ``q_v0``) are sampled once per frame with
   :func:`reference_textures` and passed in as ``reference``; without it (frame 0, the
-  intra-frame deformation) only the C_v terms are used.
+  intra-frame deformation) only the C_v terms are used. The tracker adds the first frame's
+  textures to them (:meth:`TextureStats.combined`, ``TrackerSettings.anchor_weight``).
 """
 from __future__ import annotations
 
