@@ -66,7 +66,7 @@ from .threads import Prefetch, blas_threads, map_threads, run_beside
 from .visual_hull import HullError, visual_hull_mesh
 
 __all__ = ["TrackerSettings", "FrameResult", "TrackError", "initial_state", "track_frame",
-           "track", "run", "flow_hull", "flow_support"]
+           "track", "run", "flow_hull", "flow_support", "first_frame_textures"]
 
 
 class TrackError(RuntimeError):
@@ -286,6 +286,14 @@ class _FirstFrameTextures:
         return self._cached[1]
 
 
+def first_frame_textures(rest, F, frame: Frame | None, settings: TrackerSettings):
+    """The first frame's textures for ``TrackerSettings.anchor_weight`` (None when it is 0,
+    F_e is off or the first frame is missing)."""
+    if frame is None or not (settings.anchor_weight > 0 and settings.weights.alpha):
+        return None
+    return _FirstFrameTextures(rest, F, frame, settings.anchor_weight, settings.visibility_scale)
+
+
 def _frame_iou(V, F, frame: Frame, supersample: int) -> dict:
     ious = map_threads(lambda v: float(silhouette_iou(V, F, v.camera, v.mask, supersample)),
                        frame.views)
@@ -492,16 +500,15 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
         """The C_v0 textures at t and the texture classification's leader (Eq. (13), (14))."""
         ts = time.perf_counter()
         reference, leader = None, None
-        if w.alpha and state.frame is None and state.anchor is not None:
-            reference = state.anchor(e)         # resumed, and t could not be re-read
         if w.alpha and state.frame is not None:
             vis_t = _visibility(V_t, F, state.frame, settings.visibility_scale)
             reference = _pe.reference_textures(V_t, vertex_normals(V_t, F), state.frame.views,
                                                vis_t, e)
-            if state.anchor is not None:
-                reference = reference.combined(state.anchor(e))
             if settings.texture_propagation:
                 leader = _TextureLeader(F, V_t, state.frame, vis_t, frame, settings, e)
+        if w.alpha and state.anchor is not None:      # without t's (a resume that lost it) alone
+            first = state.anchor(e)
+            reference = first if reference is None else reference.combined(first)
         stages["reference"] = time.perf_counter() - ts
         return reference, leader
 
@@ -680,26 +687,16 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
             V = np.asarray(resume["V"], np.float64)
             state = _State(F, np.asarray(resume["rest"], np.float64), V,
                            np.asarray(resume["V_prev"], np.float64), None, int(resume["frame"]))
-            if todo:
-                try:
-                    state.frame = get_frame(int(resume["frame"]))
-                except Exception as e:  # the frame of t is only needed for the C_v0 textures
-                    if log:
-                        log(f"frame {resume['frame']}: not re-read for resuming ({e}); "
-                            "its textures are skipped for the next frame")
+            if todo:   # the frame of t is only needed for the C_v0 textures
+                state.frame = _reread(get_frame, int(resume["frame"]), log,
+                                      "its textures are skipped for the next frame")
         springs0 = springs_for_mesh(state.rest, F)
         anchor = None
         if settings.anchor_weight > 0 and settings.weights.alpha and todo:
-            try:
-                f0 = first if resume is None else get_frame(frames[0])
-                anchor = _FirstFrameTextures(state.rest, F, f0, settings.anchor_weight,
-                                             settings.visibility_scale)
-            except Exception as e:
-                if resume is None:
-                    raise
-                if log:
-                    log(f"frame {frames[0]}: not re-read for resuming ({e}); the first "
-                        "frame's textures (anchor_weight) are left out of the frames to come")
+            f0 = first if resume is None else _reread(
+                get_frame, frames[0], log,
+                "the first frame's textures (anchor_weight) are left out of the frames to come")
+            anchor = first_frame_textures(state.rest, F, f0, settings)
         state.anchor = anchor
         for f in todo:
             if cancel is not None and cancel.is_set():
@@ -714,6 +711,17 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
                 return
             state = _State(F, state.rest, res.V, state.V, frame, f, res.flow_hull, anchor)
             yield res
+
+
+def _reread(get_frame, number: int, log, consequence: str) -> Frame | None:
+    """A frame read again for resuming, or None (logged with ``consequence``) when it cannot
+    be: resuming needs it for its textures only."""
+    try:
+        return get_frame(number)
+    except Exception as e:
+        if log:
+            log(f"frame {number}: not re-read for resuming ({e}); {consequence}")
+        return None
 
 
 def _prepare(observe, number: int, settings: TrackerSettings):

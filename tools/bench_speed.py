@@ -229,9 +229,7 @@ def part_b(n_frames, vertex_counts):
         V, F = visual_hull_mesh(masks, rig, target_vertices=nv, resolution=settings.hull_resolution)
         if loader is None:
             V = _snap(V, 0)
-        anchor = (_tr._FirstFrameTextures(V, F, frames[0], settings.anchor_weight,
-                                          settings.visibility_scale)
-                  if settings.anchor_weight > 0 else None)      # as core.tracker.track does
+        anchor = _tr.first_frame_textures(V, F, frames[0], settings)   # as track() does
         state = _tr._State(F, V.copy(), V, V.copy(), frames[0], frames[0].number, anchor=anchor)
         springs0 = springs_for_mesh(V, F)
         diags, cpu = [], []
