@@ -33,6 +33,20 @@ def test_project_matches_cv2(dist):
     np.testing.assert_allclose(uv, ref.reshape(-1, 2), atol=1e-9)
 
 
+def test_distortion_skipping_zero_terms_is_the_whole_formula_bit_for_bit():
+    from elastic_mesh_capture.core.capture import _distort_normalized, _distort_reference
+
+    rng = np.random.default_rng(7)
+    x, y = rng.normal(0, 0.6, 5000), rng.normal(0, 0.6, 5000)
+    full = rng.normal(0, 0.1, 12)
+    patterns = [np.zeros(12, bool), np.ones(12, bool)] + [rng.random(12) < 0.4 for _ in range(40)]
+    for on in patterns:
+        d = np.where(on, full, 0.0)
+        for ours, ref in zip(_distort_normalized(x, y, d), _distort_reference(x, y, d)):
+            assert np.array_equal(ours, ref), f"coefficients {np.flatnonzero(on)}"
+    assert not np.array_equal(_distort_normalized(x, y, full)[0], x)
+
+
 def test_points_behind_camera_are_nan():
     cam = Camera("c", 100, 100, [[100, 0, 49.5], [0, 100, 49.5], [0, 0, 1]])
     uv = cam.project([[0, 0, 1], [0, 0, -1]])

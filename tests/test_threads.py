@@ -68,7 +68,8 @@ def test_bad_thread_count_is_named(monkeypatch):
         threads.worker_count()
 
 
-def test_photometric_force_does_not_depend_on_the_thread_count(monkeypatch):
+@pytest.mark.parametrize("gradient", ["analytic", "fd", "search"])
+def test_photometric_force_does_not_depend_on_the_thread_count(monkeypatch, gradient):
     from _sphere_scene import sphere_frame
     from elastic_mesh_capture.core.forces.photometric import photometric_force, reference_textures
     from elastic_mesh_capture.core.mesh import icosphere, vertex_normals
@@ -82,7 +83,8 @@ def test_photometric_force_does_not_depend_on_the_thread_count(monkeypatch):
     out = []
     for n in ("1", "3"):
         monkeypatch.setenv("EMC_THREADS", n)
-        out.append(photometric_force(1.03 * V, N, frame.views, vis, 0.1, reference=ref))
+        out.append(photometric_force(1.03 * V, N, frame.views, vis, 0.1, reference=ref,
+                                     gradient=gradient))
     assert np.abs(out[0][0]).max() > 0
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
 

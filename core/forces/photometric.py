@@ -86,7 +86,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..threads import map_threads
+from ..threads import map_threads, worker_count
 from . import ForceInputError, View
 
 __all__ = ["TextureStats", "tangent_frames", "patch_offsets", "sample_patches",
@@ -287,26 +287,39 @@ def _counted(V, normals, view: View, visible_c, min_cos):
 
 
 def _accumulate(V, normals, views, visible, spacing, size, offsets, normalize, min_cos):
+    """The texture sums of Eq. (3) over the views, one :class:`TextureStats` per offset.
+
+    The views' patches are sampled on the shared thread pool (:func:`core.threads.map_threads`,
+    a few views at a time, so that no more than that many views' patches are held at once) and
+    summed on this thread in view order, so the result does not depend on the threads."""
     V = np.asarray(V, np.float64)
     visible = np.asarray(visible, bool)
     if visible.shape != (len(V), len(views)):
         raise ForceInputError(f"visibility has shape {visible.shape}, expected "
                               f"({len(V)}, {len(views)}) (vertices x views)")
     n, m, D = len(V), len(offsets), 3 * size * size
-    count = np.zeros(n)
-    S = np.zeros((m, n, D))
-    Q = np.zeros((m, n))
-    for c, view in enumerate(views):
-        idx = _counted(V, normals, view, visible[:, c], min_cos)
+
+    def one_view(c):
+        idx = _counted(V, normals, views[c], visible[:, c], min_cos)
         if len(idx) == 0:
-            continue
-        tex, ok = sample_patches(V, normals, view, idx, spacing, size, offsets, normalize)
-        idx, tex = idx[ok], tex[ok].astype(np.float64)
-        count[idx] += 1
-        for j in range(m):
-            S[j, idx] += tex[:, j]
-            Q[j, idx] += np.einsum("ij,ij->i", tex[:, j], tex[:, j])
-    return [TextureStats(count, S[j], Q[j]) for j in range(m)]
+            return None
+        tex, ok = sample_patches(V, normals, views[c], idx, spacing, size, offsets, normalize)
+        return idx[ok], tex[ok]
+
+    count = np.zeros(n)
+    S = np.zeros((n, m, D))
+    Q = np.zeros((n, m))
+    batch = 2 * worker_count()
+    for start in range(0, len(views), batch):
+        for sampled in map_threads(one_view, range(start, min(start + batch, len(views)))):
+            if sampled is None:
+                continue
+            idx, tex = sampled
+            tex = tex.astype(np.float64)
+            count[idx] += 1
+            S[idx] += tex
+            Q[idx] += np.einsum("ijk,ijk->ij", tex, tex)
+    return [TextureStats(count, S[:, j], Q[:, j]) for j in range(m)]
 
 
 # -- analytic gradient -----------------------------------------------------------------------
