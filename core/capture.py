@@ -184,7 +184,8 @@ class Camera:
 def _distort_normalized(x: np.ndarray, y: np.ndarray, d: np.ndarray):
     # OpenCV's rational + tangential + thin-prism model. Terms whose coefficients are zero are
     # skipped (most calibrations have k1, k2, p1, p2 and perhaps k3 only): for finite x, y the
-    # result is bit for bit that of the whole formula, at a third of its cost on patch samples.
+    # result is bit for bit that of the whole formula (tests/test_capture.py), in about three
+    # quarters of its time with k1, k2, p1, p2, k3 (72 against 99 ms on 2,000,000 points).
     k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = (float(c) for c in d)
     r2 = x * x
     r2 += y * y
@@ -204,30 +205,17 @@ def _distort_normalized(x: np.ndarray, y: np.ndarray, d: np.ndarray):
         radial /= poly(k4, k5, k6)
     xd = x * radial
     yd = y * radial
-    if p1 or p2:
-        if p1:
-            xd += (2 * p1) * x * y
-            yd += p1 * (r2 + 2 * y * y)
-        if p2:
-            xd += p2 * (r2 + 2 * x * x)
-            yd += (2 * p2) * x * y
+    if p1:
+        xd += (2 * p1) * x * y
+        yd += p1 * (r2 + 2 * y * y)
+    if p2:
+        xd += p2 * (r2 + 2 * x * x)
+        yd += (2 * p2) * x * y
     for out, a, b in ((xd, s1, s2), (yd, s3, s4)):
         if a:
             out += a * r2
         if b:
             out += b * r4
-    return xd, yd
-
-
-def _distort_reference(x, y, d):
-    """The whole formula, term by term (tests compare :func:`_distort_normalized` with it)."""
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d
-    r2 = x * x + y * y
-    r4 = r2 * r2
-    r6 = r4 * r2
-    radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
     return xd, yd
 
 

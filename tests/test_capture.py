@@ -33,8 +33,20 @@ def test_project_matches_cv2(dist):
     np.testing.assert_allclose(uv, ref.reshape(-1, 2), atol=1e-9)
 
 
+def _distort_whole_formula(x, y, d):
+    """OpenCV's distortion model written out term by term, zero coefficients included."""
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    r6 = r4 * r2
+    radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+    return xd, yd
+
+
 def test_distortion_skipping_zero_terms_is_the_whole_formula_bit_for_bit():
-    from elastic_mesh_capture.core.capture import _distort_normalized, _distort_reference
+    from elastic_mesh_capture.core.capture import _distort_normalized
 
     rng = np.random.default_rng(7)
     x, y = rng.normal(0, 0.6, 5000), rng.normal(0, 0.6, 5000)
@@ -42,7 +54,7 @@ def test_distortion_skipping_zero_terms_is_the_whole_formula_bit_for_bit():
     patterns = [np.zeros(12, bool), np.ones(12, bool)] + [rng.random(12) < 0.4 for _ in range(40)]
     for on in patterns:
         d = np.where(on, full, 0.0)
-        for ours, ref in zip(_distort_normalized(x, y, d), _distort_reference(x, y, d)):
+        for ours, ref in zip(_distort_normalized(x, y, d), _distort_whole_formula(x, y, d)):
             assert np.array_equal(ours, ref), f"coefficients {np.flatnonzero(on)}"
     assert not np.array_equal(_distort_normalized(x, y, full)[0], x)
 
