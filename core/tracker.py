@@ -155,7 +155,7 @@ class TrackerSettings:
     photometric_smoothing: int = 2       # 1-ring averaging passes on F_e (core.deform.ForceModel)
     # Mean edge lengths around a flow line's end where F_d is zero (core.forces.drift). The
     # geometric motion flow is uncertain along the surface by about half the motion; with no
-    # dead zone its error is what the mesh drifts by. 2.5 edge lengths let F_e place vertices
+    # dead zone its error is what the mesh drifts by. 3 edge lengths let F_e place vertices
     # within that uncertainty while F_d still guides motions larger than that. Measured in
     # BENCHMARKS.md (ablation rows "drift dead zone 0" and "drift dead zone 1", over the first
     # five frames; whole-capture variant "drift dead zone 2"). On the small sample, 0.5, 1, 2
@@ -169,13 +169,15 @@ class TrackerSettings:
     # point as the flow (an oracle), the worst-frame drift is 0.88 % with no dead zone but
     # 1.87 % with 3 edge lengths; with the registration's flow and no dead zone it is 2.05 %
     # (1.35 % with 3). A flow as good as the truth would need no dead zone; this one does.
-    # 2.5 rather than 3 (the default until 1c4a482): ad hoc, from the same frame-0 meshes as the
-    # tracker's at 1c4a482 (worst-frame drift), 3 -> 2.5 gave kimono-full 0.971 -> 0.938 %,
-    # crossing-full 1.257 -> 1.128 % with its legs apart at 6 of the 6 fused frames (2.25:
-    # 1.237 %; 2: 1.04 % but apart at 4 of 6, the whole-capture variant), the sample
-    # 0.511 -> 0.511 %. The landscape is not smooth: BENCHMARKS.md's variants give 3 and 2
-    # beside it, and its sensitivity section the spread over jittered frame-0 meshes.
-    drift_dead_zone: float = 2.5
+    # Tried and not adopted: 2.5 (at ddc8ee4, where it was the default, the whole benchmark
+    # but the ablations, issue 3 and speed: docs/benchmarks/experiments/drift-dead-zone-2.5/).
+    # From the defaults' frame-0 meshes it beat 3 (kimono-full 0.94 against 0.97 %,
+    # crossing-full 1.13 against 1.26 %, legs apart 6 of 6), but from the jittered frame-0
+    # meshes of the sensitivity section it did not: crossing-full 1.35, 1.36, 1.35 % against
+    # 1.32, 1.34, 1.20 with 3, and from the ground truth 1.33 against 1.13 % (kimono-full
+    # 0.91, 1.00, 0.98 against 0.98, 1.00, 0.95; from the ground truth 0.94 against 0.87).
+    # The first gain was within the spread a start 1e-6 away gives.
+    drift_dead_zone: float = 3.0
     # Motion-flow support (core.motion_flow, "Support"): vertices of the mesh at t farther than
     # this many voxels of the flow hull from the visual hull of t lie in its concavities and
     # have no match on the hull of t+1; their own matches are ignored and they move with their

@@ -578,7 +578,7 @@ CAPTURE_VARIANTS = {
     "flow damping 0.05": ["flow_damping=0.05"],
     "contact guard without sliding or releasing": ["integrator.collision_slide=0",
                                                    "integrator.collision_release="],
-    "drift dead zone 3 (the default before 2.5)": ["drift_dead_zone=3"],
+    "drift dead zone 2.5": ["drift_dead_zone=2.5"],
     "drift dead zone 2": ["drift_dead_zone=2"],
     "the paper's Eq. (3): no first-frame textures": ["anchor_weight=0"],
 }
@@ -1075,7 +1075,7 @@ def paper_claims(ab: dict) -> list[str]:
                 f"{PAPER['texture_error_off']})")]
 
 
-def build_report(results: dict) -> str:
+def build_report(results: dict, plots: str = "docs/benchmarks") -> str:
     """BENCHMARKS.md from a results dict (as written to results.json); pure, no I/O."""
     m = results.get("machine", {})
     L = ["# Benchmarks", "",
@@ -1132,8 +1132,7 @@ def build_report(results: dict) -> str:
         parts_rows = drift_parts_table(cap)
         if parts_rows:
             L += parts_rows + [""]
-        L += [f"![drift]({'docs/benchmarks/' + name + '_drift.png'}) "
-              f"![iou]({'docs/benchmarks/' + name + '_iou.png'})", ""]
+        L += [f"![drift]({plots}/{name}_drift.png) ![iou]({plots}/{name}_iou.png)", ""]
         if "legs" in cap:
             L += ["### Legs that cross and touch", ""] + legs_table(cap["legs"], cap["height"]) + [""]
         if cap.get("flow"):
@@ -1150,7 +1149,7 @@ def build_report(results: dict) -> str:
         L += ablation_table(ab) + [""] + ([f"The ground truth's own texture error on this capture (all its frames): "
                                            f"{fl:.2f}.", ""] if fl is not None else [])
         L += ["The paper's claims (Sec. 3.1):", ""] + paper_claims(ab) + [""]
-        L += [f"![ablations](docs/benchmarks/ablations_drift.png)", ""]
+        L += [f"![ablations]({plots}/ablations_drift.png)", ""]
     var = results.get("variants")
     if var:
         L += ["## Whole-capture variants", "",
@@ -1484,7 +1483,10 @@ def main(argv=None) -> int:
         head["seconds"] = time.perf_counter() - t_all
         results = save_section(out_dir, "", {}, head)
     write_plots(results, out_dir)
-    Path(args.report).write_text(build_report(results))
+    # the plots' links are relative to the report (an experiment's report elsewhere, --report
+    # with --out-dir, links its own plots)
+    plots = Path(os.path.relpath(out_dir.resolve(), Path(args.report).resolve().parent)).as_posix()
+    Path(args.report).write_text(build_report(results, plots))
     results.setdefault("seconds", time.perf_counter() - t_all)
     print(f"bench done in {results['seconds']:.0f} s; wrote {args.report} and {out_dir}/")
     return 0
