@@ -294,10 +294,14 @@ class _FirstFrameTextures:
         return self._cached[1]
 
 
+def _uses_first_frame_textures(settings: TrackerSettings) -> bool:
+    return bool(settings.anchor_weight > 0 and settings.weights.alpha)
+
+
 def first_frame_textures(rest, F, frame: Frame | None, settings: TrackerSettings):
     """The first frame's textures for ``TrackerSettings.anchor_weight`` (None when it is 0,
     F_e is off or the first frame is missing)."""
-    if frame is None or not (settings.anchor_weight > 0 and settings.weights.alpha):
+    if frame is None or not _uses_first_frame_textures(settings):
         return None
     return _FirstFrameTextures(rest, F, frame, settings.anchor_weight, settings.visibility_scale)
 
@@ -700,7 +704,7 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
                                       "its textures are skipped for the next frame")
         springs0 = springs_for_mesh(state.rest, F)
         anchor = None
-        if settings.anchor_weight > 0 and settings.weights.alpha and todo:
+        if todo and _uses_first_frame_textures(settings):
             f0 = first if resume is None else _reread(
                 get_frame, frames[0], log,
                 "the first frame's textures (anchor_weight) are left out of the frames to come")
