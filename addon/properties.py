@@ -181,6 +181,13 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
                     "one before only): ties textured surface to where it was at the start, so "
                     "errors do not pile up over the frames; 0 is the paper's model",
         default=1.0, min=0.0, soft_max=4.0, precision=2)
+    inertia_rotation: BoolProperty(
+        name="Turning Inertia",
+        description="The inertia force predicts each vertex's next position with its velocity "
+                    "turned as the surface around it turned over the last frame, so a swinging "
+                    "limb is predicted along its arc; off is the paper's straight-line "
+                    "extrapolation (Eq. 10)",
+        default=True)
     warm_start: BoolProperty(
         name="Start From Motion Flow",
         description="Start each frame's deformation at the motion flow's prediction instead of "
@@ -370,6 +377,7 @@ def tracker_settings(settings, root=None):
         hull_tolerance=int(i.hull_tolerance), flow_hull_resolution=int(t.flow_hull_resolution),
         flow_support=_f(t.flow_support), drift_normal=bool(t.drift_normal),
         warm_start="flow" if t.warm_start else "none", anchor_weight=_f(t.anchor_weight),
+        inertia_rotation=bool(t.inertia_rotation),
         hull_bounds=volume_bounds(i.volume, root) if i.volume is not None else None,
         visibility_scale=_f(t.visibility_scale), classify_motion=bool(t.classify_motion),
         stiffen=_f(t.stiffen), texture_propagation=bool(t.texture_propagation),

@@ -247,6 +247,9 @@ class ForceModel:
     drift_normal : bool
         The dead zone takes only F_d's tangential part; its part along the vertex normal is
         kept whole (:func:`core.forces.drift.drift_force` with ``normals``).
+    inertia_rotations : (n, 3, 3), optional
+        F_n's prediction turns each vertex's velocity by these rotations
+        (:func:`core.forces.inertia.predict`).
     scale_free_springs : bool
         Scale the natural lengths to the mesh's current size at every evaluation
         (:func:`core.forces.smoothness.scale_free_rest`; used for frame 0).
@@ -258,7 +261,8 @@ class ForceModel:
                  photometric: dict | None = None, visibility: dict | None = None,
                  contour_radius: float = 1.0, repulse_rings: int = 3,
                  scale_free_springs: bool = False, photometric_smoothing: int = 2,
-                 drift_dead_zone: float = 0.0, drift_normal: bool = False):
+                 drift_dead_zone: float = 0.0, drift_normal: bool = False,
+                 inertia_rotations=None):
         self.F = np.asarray(F, np.int32)
         rest_V = np.asarray(rest_V, np.float64)
         self.n = len(rest_V)
@@ -273,6 +277,7 @@ class ForceModel:
         self._flow_lines = FlowLines(flow[0], flow[1]) if flow is not None and self.weights.delta else None
         self.current = current
         self.previous = previous
+        self.inertia_rotations = inertia_rotations
         self.drift_form = drift_form
         self.inertia_form = inertia_form
         self.photometric_kw = dict(photometric or {})
@@ -377,7 +382,8 @@ class ForceModel:
             self._time("drift", t0)
         if w["inertia"]:
             t0 = time.perf_counter()
-            out["inertia"] = inertia_force(V, self.current, self.previous, form=self.inertia_form)
+            out["inertia"] = inertia_force(V, self.current, self.previous, form=self.inertia_form,
+                                           rotations=self.inertia_rotations)
             self._time("inertia", t0)
         if w["repulsive"]:
             t0 = time.perf_counter()

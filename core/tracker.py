@@ -10,7 +10,9 @@ with F_e's gradient). Then for every following frame ``t+1``:
    giving the flow lines of F_d. Choice: vertices inside the hull of ``t`` and away from its
    surface (its concavities: a sleeve's inner side, between the legs) are registered through
    their neighbours only (:func:`flow_support`; the hull of ``t`` is the one carved for the
-   previous frame). The inertia prediction ``2 q^t - q^{t-1}`` (Eq. 10) gives F_n.
+   previous frame). The inertia prediction gives F_n: Eq. (10)'s ``2 q^t - q^{t-1}`` with
+   the velocity turned by the local rotation of the surface from ``t-1`` to ``t``
+   (``TrackerSettings.inertia_rotation``, an extension; off is Eq. (10)).
 3. *Classification by motion* (2.3.1). The flow lines are clustered
    (:func:`core.classify.classify_motion`); each rigid cluster's flow ends are replaced by one
    common rotation and translation (:func:`core.classify.rigidify`) and the springs inside it
@@ -55,10 +57,11 @@ from . import classify as _cls
 from .deform import DivergenceError, ForceModel, IntegratorSettings, deform, guarded_move
 from .forces import Frame, ForceWeights
 from .forces import photometric as _pe
+from .forces.inertia import local_rotations
 from .forces.smoothness import Springs, springs_for_mesh
 from .initial_mesh import fit_template, initial_mesh
 from .mesh import edges as mesh_edges
-from .mesh import vertex_normals
+from .mesh import vertex_adjacency, vertex_normals
 from .metrics import self_intersection_count, silhouette_iou
 from .motion_flow import hull_support, motion_flow
 from .visibility import render_depths, visible_vertices
@@ -176,7 +179,9 @@ class TrackerSettings:
     # meshes of the sensitivity section it did not: crossing-full 1.35, 1.36, 1.35 % against
     # 1.32, 1.34, 1.20 with 3, and from the ground truth 1.33 against 1.13 % (kimono-full
     # 0.91, 1.00, 0.98 against 0.98, 1.00, 0.95; from the ground truth 0.94 against 0.87).
-    # The first gain was within the spread a start 1e-6 away gives.
+    # The first gain was within the spread a start 1e-6 away gives. (Its whole-capture variant
+    # row went when inertia_rotation's came, to keep the benchmark's length; that report
+    # stands as it ran.)
     drift_dead_zone: float = 3.0
     # Motion-flow support (core.motion_flow, "Support"): vertices of the mesh at t farther than
     # this many voxels of the flow hull from the visual hull of t lie in its concavities and
@@ -228,10 +233,28 @@ class TrackerSettings:
     # BENCHMARKS.md's whole-capture variant "the paper's Eq. (3)" measures it with the other
     # defaults.
     anchor_weight: float = 1.0
+    # F_n's prediction turns each vertex's velocity by the rotation of the surface around it
+    # from t-1 to t, q^t + R_v (q^t - q^{t-1}) (core.forces.inertia.local_rotations over the
+    # vertex's inertia_rings-ring), an extension of the paper; False is its Eq. (10),
+    # 2 q^t - q^{t-1}. Eq. (10) carries a point on a rotating part along the tangent of its
+    # arc, outwards from the pivot: a swinging leg's points are predicted lower along the leg
+    # every frame, and on crossing-full's untextured legs (the drift dead zone leaves their
+    # motion along the surface to F_n) the mesh slid down them by about 1 % of the height by
+    # frame 9. The turned velocity follows the arc, and is Eq. (10) where the surface only
+    # translates. Measured ad hoc from the frame-0 meshes of the sensitivity section
+    # (worst-frame mean drift, %; Eq. (10) -> turned; unjittered, seeds 1, 2, 3, from the
+    # ground truth): crossing-full 1.26, 1.32, 1.34, 1.20, 1.13 -> 0.99, 0.98, 1.06, 0.96,
+    # 1.14; kimono-full 0.97, 0.98, 1.00, 0.95, 0.87 -> 0.98, 0.94, 1.04, 0.99, 0.91; the
+    # sample 0.51 -> 0.48. Rings 1 and 4 on crossing-full: 1.05 and 1.03 %. BENCHMARKS.md's
+    # whole-capture variant "the paper's Eq. (10)" measures it with the other defaults.
+    inertia_rotation: bool = True
+    inertia_rings: int = 2
 
     def __post_init__(self):
         if not self.anchor_weight >= 0:
             raise ValueError(f"anchor_weight={self.anchor_weight!r}: expected a weight >= 0")
+        if int(self.inertia_rings) < 1:
+            raise ValueError(f"inertia_rings={self.inertia_rings!r}: expected 1 or more rings")
         if self.warm_start not in WARM_STARTS:
             raise ValueError(f"warm_start={self.warm_start!r}: expected one of "
                              f"{', '.join(WARM_STARTS)}")
@@ -528,6 +551,13 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     # on each other: they run side by side (core.threads.run_beside; stage times overlap)
     (flow, springs, n_clusters, support_info), (reference, leader) = run_beside(motion, textures)
 
+    rotations = None
+    if w.epsilon and settings.inertia_rotation:
+        # F_n's prediction turns each velocity with the surface (TrackerSettings.inertia_rotation)
+        ts = time.perf_counter()
+        rotations = local_rotations(V_t, state.V_prev, vertex_adjacency(F, len(V_t)),
+                                    settings.inertia_rings)
+        stages["inertia_rotations"] = time.perf_counter() - ts
     # 4. deform
     model = ForceModel(F, V_t, frame, w, springs=springs, reference=reference, flow=flow,
                        current=V_t, previous=state.V_prev, drift_form=settings.drift_form,
@@ -535,7 +565,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
                        visibility={"scale": settings.visibility_scale},
                        photometric_smoothing=settings.photometric_smoothing,
                        drift_dead_zone=settings.drift_dead_zone,
-                       drift_normal=settings.drift_normal)
+                       drift_normal=settings.drift_normal, inertia_rotations=rotations)
     callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
     # warm start (see TrackerSettings.warm_start): the frame's deformation starts from the
     # flow's prediction, through the integrator's fold and contact guards

@@ -6,13 +6,13 @@ from _sphere_scene import sphere_frame
 from elastic_mesh_capture.core.forces import (ForceNormalizer, ForceWeights, View, normalize_max,
                                               total_force)
 from elastic_mesh_capture.core.forces.drift import drift_force, line_potential, nearest_lines
-from elastic_mesh_capture.core.forces.inertia import inertia_force, predict
+from elastic_mesh_capture.core.forces.inertia import inertia_force, local_rotations, predict
 from elastic_mesh_capture.core.forces.photometric import photometric_energy, photometric_force
 from elastic_mesh_capture.core.forces.repulsive import repulsive_force, ring_neighbourhood
 from elastic_mesh_capture.core.forces.silhouette import silhouette_force
 from elastic_mesh_capture.core.forces.smoothness import (smoothness_force, spring_energy,
                                                          springs_for_mesh)
-from elastic_mesh_capture.core.mesh import edges, icosphere, vertex_normals
+from elastic_mesh_capture.core.mesh import edges, icosphere, vertex_adjacency, vertex_normals
 from elastic_mesh_capture.core.visibility import contour_generators, visible_vertices
 
 
@@ -153,6 +153,52 @@ def test_inertia_pulls_towards_extrapolation():
     for _ in range(100):
         x = x + 0.1 * inertia_force(x, cur, prev)
     assert np.allclose(x[0], [0.2, 0, 0], atol=1e-4)
+
+
+def _rotation(axis, angle):
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def test_rotated_prediction_follows_a_swing():
+    """A limb swinging about a pivot: each point's velocity turned by the local rotation lands
+    on the next position of the swing, where Eq. (10) overshoots outwards along the tangent."""
+    V, F = icosphere(3)
+    V = V * [0.2, 0.2, 1.0]                         # a limb hanging from a pivot above it
+    pivot, R = np.array([0.0, 0.0, 1.5]), _rotation([1.0, 0.2, 0.0], 0.08)
+    prev = V
+    cur = (prev - pivot) @ R.T + pivot
+    nxt = (cur - pivot) @ R.T + pivot
+    Rs = local_rotations(cur, prev, vertex_adjacency(F, len(V)), rings=2)
+    assert np.allclose(Rs, R, atol=1e-9)
+    assert np.allclose(predict(cur, prev, Rs), nxt, atol=1e-9)
+    linear = np.linalg.norm(predict(cur, prev) - nxt, axis=1)
+    assert linear.max() > 1e-2                       # Eq. (10) misses the arc
+    # radially outwards: farther from the pivot than the swing goes
+    assert np.all(np.linalg.norm(predict(cur, prev) - pivot, axis=1)
+                  > np.linalg.norm(nxt - pivot, axis=1) - 1e-12)
+    f = inertia_force(cur, cur, prev, rotations=Rs)
+    assert np.allclose(f, 2 * (nxt - cur), atol=1e-9)
+
+
+def test_local_rotations_of_a_translation_or_standstill_are_identity():
+    V, F = icosphere(2)
+    A = vertex_adjacency(F, len(V))
+    for cur in (V + [0.3, -0.1, 0.2], V):
+        Rs = local_rotations(cur, V, A)
+        assert np.allclose(Rs, np.eye(3), atol=1e-9)
+        assert np.allclose(predict(cur, V, Rs), predict(cur, V), atol=1e-12)
+    with pytest.raises(Exception, match="rotations have shape"):
+        predict(V, V, np.zeros((3, 3, 3)))
+
+
+def test_local_rotations_are_proper_rotations_under_noise():
+    rng = np.random.default_rng(0)
+    V, F = icosphere(2)
+    Rs = local_rotations(V + rng.normal(scale=0.05, size=V.shape), V, vertex_adjacency(F, len(V)))
+    assert np.allclose(np.einsum("nji,njk->nik", Rs, Rs), np.eye(3), atol=1e-9)
+    assert np.allclose(np.linalg.det(Rs), 1.0)
 
 
 # -- repulsive -------------------------------------------------------------------------------
