@@ -182,6 +182,19 @@ def test_rotated_prediction_follows_a_swing():
     assert np.allclose(f, 2 * (nxt - cur), atol=1e-9)
 
 
+def test_force_model_hands_the_rotations_to_inertia(scene):
+    from elastic_mesh_capture.core.deform import ForceModel
+
+    V, F = icosphere(2)
+    prev, cur = V, V * 1.01 + [0.02, 0.0, 0.0]
+    Rs = np.repeat(_rotation([0, 0, 1], 0.3)[None], len(V), axis=0)
+    w = ForceWeights(alpha=0.0, beta=0.0, gamma=0.0, delta=0.0, epsilon=0.1, zeta=0.0)
+    for rot in (None, Rs):
+        model = ForceModel(F, cur, scene, w, current=cur, previous=prev, inertia_rotations=rot)
+        raw, _ = model.forces(cur, model.refresh(cur))
+        np.testing.assert_allclose(raw["inertia"], 2 * (predict(cur, prev, rot) - cur), atol=1e-12)
+
+
 def test_local_rotations_of_a_translation_or_standstill_are_identity():
     V, F = icosphere(2)
     A = vertex_adjacency(F, len(V))

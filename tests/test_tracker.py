@@ -176,6 +176,36 @@ def test_frame_zero_searches_along_the_normals_before_the_gradient(capture):
         assert abs(np.median(radius) / RADIUS - 1) < 0.06
 
 
+def test_inertia_turns_with_the_surface_from_the_second_tracked_frame(capture, monkeypatch):
+    """inertia_rotation (the default): from the second tracked frame on (the first has no
+    q^{t-1}), the rotations of the surface from the mesh of t-1 to that of t are fitted and F_n's
+    prediction turns each velocity by them; off, Eq. (10) predicts alone."""
+    loader = FrameLoader(capture)
+    seen = []
+
+    def spy(current, previous, adjacency, rings=2):
+        seen.append((np.array(current), np.array(previous), rings))
+        return real(current, previous, adjacency, rings)
+
+    real = tracker.local_rotations
+    monkeypatch.setattr(tracker, "local_rotations", spy)
+    short = IntegratorSettings(max_iterations=3)
+    assert tracker.TrackerSettings().inertia_rotation is True
+    res = list(tracker.track(loader.frame, [0, 1, 2], _settings(integrator=short)))
+    assert len(seen) == 1 and seen[0][2] == 2
+    np.testing.assert_array_equal(seen[0][0], res[1].V)
+    np.testing.assert_array_equal(seen[0][1], res[0].V)
+    assert "inertia_rotations" not in res[1].diagnostics["stage_seconds"]
+    assert "inertia_rotations" in res[2].diagnostics["stage_seconds"]
+    seen.clear()
+    plain = list(tracker.track(loader.frame, [0, 1, 2], _settings(integrator=short,
+                                                                   inertia_rotation=False)))
+    assert seen == [] and "inertia_rotations" not in plain[2].diagnostics["stage_seconds"]
+    np.testing.assert_array_equal(plain[1].V, res[1].V)     # frame 1 has no inertia either way
+    with pytest.raises(ValueError, match="inertia_rings=0"):
+        tracker.TrackerSettings(inertia_rings=0)
+
+
 def test_a_negative_first_frame_texture_weight_is_an_error():
     with pytest.raises(ValueError, match="anchor_weight=-1"):
         tracker.TrackerSettings(anchor_weight=-1.0)

@@ -55,9 +55,24 @@ def predict(current, previous, rotations=None) -> np.ndarray:
 
 
 def local_rotations(current, previous, adjacency, rings: int = 2) -> np.ndarray:
-    """The rotation (n, 3, 3) of the surface around each vertex from ``previous`` to
-    ``current``: the Kabsch fit over the vertex and its ``rings``-ring (``adjacency`` (n, n)
-    sparse, the mesh's vertex adjacency)."""
+    """The rotation of the surface around each vertex from ``previous`` to ``current``.
+
+    Parameters
+    ----------
+    current, previous : (n, 3) float64
+        ``q^t`` and ``q^{t-1}``.
+    adjacency : (n, n) sparse matrix
+        The mesh's vertex adjacency (:func:`core.mesh.vertex_adjacency`).
+    rings : int
+        The neighbourhood of a vertex: itself and its ``rings``-ring, equally weighted.
+
+    Returns
+    -------
+    (n, 3, 3) float64
+        ``R_v``, the proper rotation that best maps the neighbourhood's ``previous``
+        positions onto its ``current`` ones about their centroids (Kabsch, by SVD); the
+        identity where the neighbourhood only translated.
+    """
     import scipy.sparse as sp
 
     c = np.asarray(current, np.float64)
@@ -107,7 +122,7 @@ def inertia_force(V, current, previous, form: str = "end", rotations=None) -> np
     return line_potential(V, np.asarray(current, np.float64), qhat, form)[1]
 
 
-def inertia_energy(V, current, previous, form: str = "end") -> np.ndarray:
-    """E_n (n,)."""
+def inertia_energy(V, current, previous, form: str = "end", rotations=None) -> np.ndarray:
+    """E_n (n,) (``rotations``: see :func:`predict`)."""
     return line_potential(np.asarray(V, np.float64), np.asarray(current, np.float64),
-                          predict(current, previous), form)[0]
+                          predict(current, previous, rotations), form)[0]
