@@ -241,13 +241,16 @@ class TrackerSettings:
     # every frame, and on crossing-full's untextured legs (the drift dead zone leaves their
     # motion along the surface to F_n) the mesh slid down them by about 1 % of the height by
     # frame 9. The turned velocity follows the arc, and is Eq. (10) where the surface only
-    # translates. Measured ad hoc from the frame-0 meshes of the sensitivity section
-    # (worst-frame mean drift, %; Eq. (10) -> turned; unjittered, seeds 1, 2, 3, from the
-    # ground truth): crossing-full 1.26, 1.32, 1.34, 1.20, 1.13 -> 0.99, 0.98, 1.06, 0.96,
-    # 1.14; kimono-full 0.97, 0.98, 1.00, 0.95, 0.87 -> 0.98, 0.94, 1.04, 0.99, 0.91; the
-    # sample 0.51 -> 0.48. Rings 1 and 4 on crossing-full: 1.05 and 1.03 %. BENCHMARKS.md's
-    # whole-capture variant "the paper's Eq. (10)" measures it with the other defaults.
+    # translates. BENCHMARKS.md at f10ff94 (worst-frame mean drift, %; Eq. (10), from the
+    # previous report -> turned; unjittered, seeds 1, 2, 3, from the ground truth):
+    # crossing-full 1.26, 1.32, 1.34, 1.20, 1.13 -> 0.99, 0.98, 1.06, 0.96, 1.14;
+    # kimono-full 0.97, 0.98, 1.00, 0.95, 0.87 -> 0.98, 0.94, 1.04, 0.98, 0.91, but its
+    # seed 2 ends with a minimum IoU of 0.937 (0.9525 before; the others 0.952 to 0.962);
+    # the sample 0.51 -> 0.48. The whole-capture variant "the paper's Eq. (10)" is the
+    # other defaults with this off.
     inertia_rotation: bool = True
+    # The neighbourhood of the rotations' fits: the vertex and its inertia_rings-ring. Ad hoc
+    # on crossing-full: 1, 2 and 4 rings gave 1.05, 0.99 and 1.03 % worst-frame drift.
     inertia_rings: int = 2
 
     def __post_init__(self):
