@@ -128,7 +128,7 @@ import numpy as np
 from .forces import FORCE_NAMES, ForceNormalizer, ForceWeights, Frame, total_force
 from .forces import photometric as _pe
 from .forces.drift import FlowLines, drift_force
-from .forces.inertia import inertia_force
+from .forces.inertia import inertia_force, predict
 from .forces.repulsive import repulsive_force, ring_neighbourhood
 from .forces.silhouette import silhouette_force
 from .forces.smoothness import Springs, scale_free_rest, smoothness_force, springs_for_mesh
@@ -277,7 +277,10 @@ class ForceModel:
         self._flow_lines = FlowLines(flow[0], flow[1]) if flow is not None and self.weights.delta else None
         self.current = current
         self.previous = previous
-        self.inertia_rotations = inertia_rotations
+        # F_n's target, once per deformation (core.forces.inertia.predict)
+        self._inertia_target = (predict(current, previous, inertia_rotations)
+                                if self.weights.epsilon and current is not None
+                                and previous is not None else None)
         self.drift_form = drift_form
         self.inertia_form = inertia_form
         self.photometric_kw = dict(photometric or {})
@@ -383,7 +386,7 @@ class ForceModel:
         if w["inertia"]:
             t0 = time.perf_counter()
             out["inertia"] = inertia_force(V, self.current, self.previous, form=self.inertia_form,
-                                           rotations=self.inertia_rotations)
+                                           prediction=self._inertia_target)
             self._time("inertia", t0)
         if w["repulsive"]:
             t0 = time.perf_counter()

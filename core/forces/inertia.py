@@ -97,7 +97,8 @@ def local_rotations(current, previous, adjacency, rings: int = 2) -> np.ndarray:
     return np.einsum("nji,nj,nkj->nik", Wt, D, U)
 
 
-def inertia_force(V, current, previous, form: str = "end", rotations=None) -> np.ndarray:
+def inertia_force(V, current, previous, form: str = "end", rotations=None,
+                  prediction=None) -> np.ndarray:
     """Eq. (11): ``F_n(v) = grad E_n(q_v)``.
 
     Parameters
@@ -110,13 +111,16 @@ def inertia_force(V, current, previous, form: str = "end", rotations=None) -> np
         See :mod:`core.forces.drift`.
     rotations : (n, 3, 3), optional
         See :func:`predict`.
+    prediction : (n, 3) float64, optional
+        ``predict(current, previous, rotations)`` when it is known already (a deformation
+        asks for F_n at every iteration; the prediction does not change).
 
     Returns
     -------
     (n, 3) float64
     """
     V = np.asarray(V, np.float64)
-    qhat = predict(current, previous, rotations)
+    qhat = predict(current, previous, rotations) if prediction is None else np.asarray(prediction, np.float64)
     if V.shape != qhat.shape:
         raise ForceInputError(f"mesh has shape {V.shape} but the previous frames {qhat.shape}")
     return line_potential(V, np.asarray(current, np.float64), qhat, form)[1]
