@@ -16,7 +16,8 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 __all__ = [
-    "MeshError", "icosphere", "edges", "edge_faces", "vertex_adjacency", "face_normals",
+    "MeshError", "icosphere", "edges", "edge_faces", "vertex_adjacency", "ring_neighbourhood",
+    "face_normals",
     "face_areas", "vertex_normals", "edge_lengths", "is_watertight", "is_manifold",
     "euler_characteristic", "structural_springs", "flex_springs", "spring_lengths",
     "geodesic_distances", "self_intersections", "intersecting_pairs", "untangle",
@@ -185,6 +186,36 @@ def vertex_adjacency(F, n: int | None = None) -> sp.csr_matrix:
                        (np.concatenate([E[:, 0], E[:, 1]]), np.concatenate([E[:, 1], E[:, 0]]))),
                       shape=(n, n))
     return A.tocsr()
+
+
+def ring_neighbourhood(edges_, n: int, rings: int = 3) -> sp.csr_matrix:
+    """Each vertex's closed ``rings``-ring: the vertices within ``rings`` edge hops of it.
+
+    Parameters
+    ----------
+    edges_ : (k, 2) int array
+        The mesh's edges (:func:`edges`).
+    n : int
+        Number of vertices.
+    rings : int
+        Edge hops (1: the vertex and its 1-ring).
+
+    Returns
+    -------
+    (n, n) scipy.sparse.csr_matrix of int8, sorted indices
+        1 where two vertices are within ``rings`` hops (the diagonal included): the pattern
+        of ``(A + I)^rings`` of the edge graph.
+    """
+    E = np.asarray(edges_, np.int64)
+    A = sp.coo_matrix((np.ones(2 * len(E), np.int8), (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])),
+                      shape=(n, n)).tocsr()
+    A = (A + sp.identity(n, dtype=np.int8, format="csr")).astype(bool).astype(np.int8)
+    R = A.copy()
+    for _ in range(int(rings) - 1):
+        R = (R @ A).astype(bool).astype(np.int8)
+    R = R.tocsr()
+    R.sort_indices()
+    return R
 
 
 def structural_springs(F) -> np.ndarray:

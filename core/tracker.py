@@ -61,7 +61,7 @@ from .forces.inertia import local_rotations
 from .forces.smoothness import Springs, springs_for_mesh
 from .initial_mesh import fit_template, initial_mesh
 from .mesh import edges as mesh_edges
-from .mesh import vertex_adjacency, vertex_normals
+from .mesh import ring_neighbourhood, vertex_normals
 from .metrics import self_intersection_count, silhouette_iou
 from .motion_flow import hull_support, motion_flow
 from .visibility import render_depths, visible_vertices
@@ -558,8 +558,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     if w.epsilon and settings.inertia_rotation:
         # F_n's prediction turns each velocity with the surface (TrackerSettings.inertia_rotation)
         ts = time.perf_counter()
-        rotations = local_rotations(V_t, state.V_prev, vertex_adjacency(F, len(V_t)),
-                                    settings.inertia_rings)
+        rotations = local_rotations(V_t, state.V_prev,
+                                    ring_neighbourhood(mesh_edges(F), len(V_t), settings.inertia_rings))
         stages["inertia_rotations"] = time.perf_counter() - ts
     # 4. deform
     model = ForceModel(F, V_t, frame, w, springs=springs, reference=reference, flow=flow,

@@ -12,7 +12,7 @@ from elastic_mesh_capture.core.forces.repulsive import repulsive_force, ring_nei
 from elastic_mesh_capture.core.forces.silhouette import silhouette_force
 from elastic_mesh_capture.core.forces.smoothness import (smoothness_force, spring_energy,
                                                          springs_for_mesh)
-from elastic_mesh_capture.core.mesh import edges, icosphere, vertex_adjacency, vertex_normals
+from elastic_mesh_capture.core.mesh import edges, icosphere, vertex_normals
 from elastic_mesh_capture.core.visibility import contour_generators, visible_vertices
 
 
@@ -170,7 +170,7 @@ def test_rotated_prediction_follows_a_swing():
     prev = V
     cur = (prev - pivot) @ R.T + pivot
     nxt = (cur - pivot) @ R.T + pivot
-    Rs = local_rotations(cur, prev, vertex_adjacency(F, len(V)), rings=2)
+    Rs = local_rotations(cur, prev, ring_neighbourhood(edges(F), len(V), 2))
     assert np.allclose(Rs, R, atol=1e-9)
     assert np.allclose(predict(cur, prev, Rs), nxt, atol=1e-9)
     linear = np.linalg.norm(predict(cur, prev) - nxt, axis=1)
@@ -197,19 +197,22 @@ def test_force_model_hands_the_rotations_to_inertia(scene):
 
 def test_local_rotations_of_a_translation_or_standstill_are_identity():
     V, F = icosphere(2)
-    A = vertex_adjacency(F, len(V))
+    N2 = ring_neighbourhood(edges(F), len(V), 2)
     for cur in (V + [0.3, -0.1, 0.2], V):
-        Rs = local_rotations(cur, V, A)
+        Rs = local_rotations(cur, V, N2)
         assert np.allclose(Rs, np.eye(3), atol=1e-9)
         assert np.allclose(predict(cur, V, Rs), predict(cur, V), atol=1e-12)
     with pytest.raises(Exception, match="rotations have shape"):
         predict(V, V, np.zeros((3, 3, 3)))
+    with pytest.raises(ValueError, match="neighbourhood has shape"):
+        local_rotations(V, V, ring_neighbourhood(edges(F), len(V) + 1, 2))
 
 
 def test_local_rotations_are_proper_rotations_under_noise():
     rng = np.random.default_rng(0)
     V, F = icosphere(2)
-    Rs = local_rotations(V + rng.normal(scale=0.05, size=V.shape), V, vertex_adjacency(F, len(V)))
+    Rs = local_rotations(V + rng.normal(scale=0.05, size=V.shape), V,
+                         ring_neighbourhood(edges(F), len(V), 2))
     assert np.allclose(np.einsum("nji,njk->nik", Rs, Rs), np.eye(3), atol=1e-9)
     assert np.allclose(np.linalg.det(Rs), 1.0)
 

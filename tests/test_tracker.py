@@ -9,6 +9,7 @@ from _tiny_capture import RADIUS, sphere_center, write_tiny_capture
 from elastic_mesh_capture.core import track_io, tracker
 from elastic_mesh_capture.core.capture_file import load_capture
 from elastic_mesh_capture.core.deform import IntegratorSettings
+from elastic_mesh_capture.core.mesh import edges, ring_neighbourhood
 from elastic_mesh_capture.core.observations import FrameLoader
 
 SETTINGS = dict(vertices=400, hull_resolution=40, flow_hull_resolution=32,
@@ -183,16 +184,18 @@ def test_inertia_turns_with_the_surface_from_the_second_tracked_frame(capture, m
     loader = FrameLoader(capture)
     seen = []
 
-    def spy(current, previous, adjacency, rings=2):
-        seen.append((np.array(current), np.array(previous), rings))
-        return real(current, previous, adjacency, rings)
+    def spy(current, previous, neighbourhood):
+        seen.append((np.array(current), np.array(previous), neighbourhood))
+        return real(current, previous, neighbourhood)
 
     real = tracker.local_rotations
     monkeypatch.setattr(tracker, "local_rotations", spy)
     short = IntegratorSettings(max_iterations=3)
     assert tracker.TrackerSettings().inertia_rotation is True
     res = list(tracker.track(loader.frame, [0, 1, 2], _settings(integrator=short)))
-    assert len(seen) == 1 and seen[0][2] == 2
+    assert len(seen) == 1
+    two_ring = ring_neighbourhood(edges(res[0].faces), len(res[0].V), 2)
+    assert (seen[0][2] != two_ring).nnz == 0                  # inertia_rings=2: the 2-ring
     np.testing.assert_array_equal(seen[0][0], res[1].V)
     np.testing.assert_array_equal(seen[0][1], res[0].V)
     assert "inertia_rotations" not in res[1].diagnostics["stage_seconds"]

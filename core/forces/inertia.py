@@ -54,17 +54,17 @@ def predict(current, previous, rotations=None) -> np.ndarray:
     return c + np.einsum("nij,nj->ni", R, c - p)
 
 
-def local_rotations(current, previous, adjacency, rings: int = 2) -> np.ndarray:
+def local_rotations(current, previous, neighbourhood) -> np.ndarray:
     """The rotation of the surface around each vertex from ``previous`` to ``current``.
 
     Parameters
     ----------
     current, previous : (n, 3) float64
         ``q^t`` and ``q^{t-1}``.
-    adjacency : (n, n) sparse matrix
-        The mesh's vertex adjacency (:func:`core.mesh.vertex_adjacency`).
-    rings : int
-        The neighbourhood of a vertex: itself and its ``rings``-ring, equally weighted.
+    neighbourhood : (n, n) sparse matrix
+        Each vertex's neighbourhood, itself included, whose points are fitted equally
+        weighted: :func:`core.mesh.ring_neighbourhood` of the mesh's edges (the tracker uses
+        the 2-ring, :class:`core.tracker.TrackerSettings` ``inertia_rings``).
 
     Returns
     -------
@@ -78,11 +78,9 @@ def local_rotations(current, previous, adjacency, rings: int = 2) -> np.ndarray:
     c = np.asarray(current, np.float64)
     p = np.asarray(previous, np.float64)
     n = len(c)
-    A = sp.csr_matrix(adjacency, dtype=np.float64) + sp.identity(n, format="csr")
-    A.data[:] = 1.0
-    M = sp.identity(n, format="csr")
-    for _ in range(max(1, int(rings))):
-        M = M @ A
+    M = sp.csr_matrix(neighbourhood, dtype=np.float64)
+    if M.shape != (n, n):
+        raise ValueError(f"neighbourhood has shape {M.shape}, expected ({n}, {n})")
     M.data[:] = 1.0
     M = sp.diags(1.0 / np.asarray(M.sum(axis=1)).ravel()) @ M          # neighbourhood means
     mp, mc = M @ p, M @ c

@@ -26,6 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from ..mesh import ring_neighbourhood
 from . import ForceInputError
 
 __all__ = ["shortest_incident_edge", "ring_neighbourhood", "repulsive_force"]
@@ -40,20 +41,6 @@ def shortest_incident_edge(V, edges_) -> np.ndarray:
     np.minimum.at(out, E[:, 0], L)
     np.minimum.at(out, E[:, 1], L)
     return out
-
-
-def ring_neighbourhood(edges_, n: int, rings: int = 3) -> sp.csr_matrix:
-    """Sparse boolean (n, n): True where two vertices are within ``rings`` edge hops."""
-    E = np.asarray(edges_, np.int64)
-    A = sp.coo_matrix((np.ones(2 * len(E), np.int8), (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])),
-                      shape=(n, n)).tocsr()
-    A = (A + sp.identity(n, dtype=np.int8, format="csr")).astype(bool).astype(np.int8)
-    R = A.copy()
-    for _ in range(int(rings) - 1):
-        R = (R @ A).astype(bool).astype(np.int8)
-    R = R.tocsr()
-    R.sort_indices()
-    return R
 
 
 def _in_sparse(R: sp.csr_matrix, i, j) -> np.ndarray:
