@@ -230,6 +230,7 @@ class EMC_PT_track_settings(_Stage, bpy.types.Panel):
         col.prop(t, "warm_start")
         col.prop(t, "anchor_weight")
         col.prop(t, "inertia_rotation")
+        col.prop(t, "photometric_every")
         col = layout.column(align=True)
         col.prop(t, "texture_propagation")
         sub = col.column(align=True)

@@ -188,6 +188,13 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
                     "limb is predicted along its arc; off is the paper's straight-line "
                     "extrapolation (Eq. 10)",
         default=True)
+    photometric_every: IntProperty(
+        name="Photometric Every",
+        description="Evaluate the photometric force (F_e, the costliest) at every this many "
+                    "deformation iterations and after each visibility refresh, and reuse it "
+                    "in between; 1 evaluates it at every iteration, as the paper does (slower, "
+                    "about as accurate)",
+        default=2, min=1, soft_max=4)
     warm_start: BoolProperty(
         name="Start From Motion Flow",
         description="Start each frame's deformation at the motion flow's prediction instead of "
@@ -377,7 +384,7 @@ def tracker_settings(settings, root=None):
         hull_tolerance=int(i.hull_tolerance), flow_hull_resolution=int(t.flow_hull_resolution),
         flow_support=_f(t.flow_support), drift_normal=bool(t.drift_normal),
         warm_start="flow" if t.warm_start else "none", anchor_weight=_f(t.anchor_weight),
-        inertia_rotation=bool(t.inertia_rotation),
+        inertia_rotation=bool(t.inertia_rotation), photometric_every=int(t.photometric_every),
         hull_bounds=volume_bounds(i.volume, root) if i.volume is not None else None,
         visibility_scale=_f(t.visibility_scale), classify_motion=bool(t.classify_motion),
         stiffen=_f(t.stiffen), texture_propagation=bool(t.texture_propagation),

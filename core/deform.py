@@ -253,6 +253,12 @@ class ForceModel:
     scale_free_springs : bool
         Scale the natural lengths to the mesh's current size at every evaluation
         (:func:`core.forces.smoothness.scale_free_rest`; used for frame 0).
+    photometric_every : int
+        F_e (with E_e) is evaluated afresh at every ``photometric_every``-th call of
+        :meth:`forces` and at the first call with a new :class:`MeshState` (a refresh); the
+        calls between return the last evaluation. 1 (the default here) evaluates it at
+        every call, as the paper's loop does; the tracker uses 2
+        (:class:`core.tracker.TrackerSettings`, where it is measured).
     """
 
     def __init__(self, F, rest_V, frame: Frame, weights: ForceWeights | None = None,
@@ -262,7 +268,7 @@ class ForceModel:
                  contour_radius: float = 1.0, repulse_rings: int = 3,
                  scale_free_springs: bool = False, photometric_smoothing: int = 2,
                  drift_dead_zone: float = 0.0, drift_normal: bool = False,
-                 inertia_rotations=None):
+                 inertia_rotations=None, photometric_every: int = 1):
         self.F = np.asarray(F, np.int32)
         rest_V = np.asarray(rest_V, np.float64)
         self.n = len(rest_V)
@@ -285,6 +291,10 @@ class ForceModel:
         self.inertia_form = inertia_form
         self.photometric_kw = dict(photometric or {})
         self.photometric_smoothing = int(photometric_smoothing)
+        self.photometric_every = int(photometric_every)
+        if self.photometric_every < 1:
+            raise ValueError(f"photometric_every={photometric_every}: expected 1 or more iterations")
+        self._pe_cache = None        # (state, F_e, E_e, age) of the last evaluation
         self.drift_dead_zone = float(drift_dead_zone) * self.edge_length
         self.drift_normal = bool(drift_normal)
         self._ring_mean = None
@@ -358,11 +368,17 @@ class ForceModel:
         normals = vertex_normals(V, self.F)
         if w["photometric"]:
             t0 = time.perf_counter()
-            out["photometric"], extra["E_e"] = _pe.photometric_force(
-                V, normals, self.frame.views, state.visible, self.edge_length,
-                reference=self.reference, **self.photometric_kw)
-            if self.photometric_smoothing > 0:
-                out["photometric"] = self.smooth(out["photometric"], self.photometric_smoothing)
+            c = self._pe_cache
+            if c is not None and c[0] is state and c[3] < self.photometric_every:
+                out["photometric"], extra["E_e"] = c[1], c[2]
+                self._pe_cache = (state, c[1], c[2], c[3] + 1)
+            else:
+                out["photometric"], extra["E_e"] = _pe.photometric_force(
+                    V, normals, self.frame.views, state.visible, self.edge_length,
+                    reference=self.reference, **self.photometric_kw)
+                if self.photometric_smoothing > 0:
+                    out["photometric"] = self.smooth(out["photometric"], self.photometric_smoothing)
+                self._pe_cache = (state, out["photometric"], extra["E_e"], 1)
             self._time("photometric", t0)
         if w["silhouette"]:
             t0 = time.perf_counter()

@@ -156,12 +156,31 @@ class TrackerSettings:
     # benchmark scores IoU itself with 4 x 4 coverage (core.metrics.silhouette_ious).
     iou_supersample: int = 1
     photometric_smoothing: int = 2       # 1-ring averaging passes on F_e (core.deform.ForceModel)
+    # F_e is evaluated afresh at every photometric_every-th iteration of a frame's deformation
+    # and whenever visibility is refreshed (core.deform.ForceModel); the iterations between
+    # reuse the last F_e (and E_e). The paper's loop re-evaluates every force at every
+    # iteration (1). F_e is the costliest force (sampling a patch per vertex and camera) and
+    # changes little between two iterations (a vertex moves by 0.01 to 0.1 mean edge lengths
+    # per iteration, its patch spans one): with 2 a frame takes 24 evaluations instead of 40.
+    # Worst-frame mean drift (%; unjittered, the sensitivity section's seeds 1, 2, 3, from the
+    # ground truth), 1 (BENCHMARKS.md at f10ff94) -> 2 (ad hoc, c0ae313 with this option,
+    # from the same frame-0 meshes): crossing-full 0.99, 0.98, 1.06, 0.96, 1.14 -> 0.96, 0.93,
+    # 1.02, 1.01, 1.08; kimono-full 0.98, 0.94, 1.04, 0.98, 0.91 -> 0.97, 0.96, 1.01, 0.99,
+    # 0.89 (seed 2's minimum IoU 0.937 -> 0.948); the sample 0.48 -> 0.49. Not adopted, ad
+    # hoc likewise: 3 (crossing-full 1.18, 1.13, 1.03, 0.99, 1.02), reusing F_d the same way
+    # (1.26, 1.16, 1.18, 1.08, 1.02) and refreshing visibility every 10 iterations instead of
+    # 5 (1.05, 1.10, 1.02, 1.02, 1.21). One frame of the scale capture, both rates in one
+    # process: 0.87 times the time of 1 at 14,735 vertices (3 repeats), 0.71 at 34,139 (2).
+    photometric_every: int = 2
     # Mean edge lengths around a flow line's end where F_d is zero (core.forces.drift). The
     # geometric motion flow is uncertain along the surface by about half the motion; with no
     # dead zone its error is what the mesh drifts by. 3 edge lengths let F_e place vertices
     # within that uncertainty while F_d still guides motions larger than that. Measured in
     # BENCHMARKS.md (ablation rows "drift dead zone 0" and "drift dead zone 1", over the first
-    # five frames; whole-capture variant "drift dead zone 2"). On the small sample, 0.5, 1, 2
+    # five frames). The whole-capture variant "drift dead zone 2", in BENCHMARKS.md at f10ff94
+    # (its row went when photometric_every's came): worst-frame drift 0.48 % on the sample,
+    # 0.97 % on kimono-full, 0.98 % on crossing-full (legs apart at 5 of its 6 fused frames,
+    # 6 with 3), against 0.48, 0.98 and 0.99 % with 3. On the small sample, 0.5, 1, 2
     # and 3 edge lengths left 1.76, 0.97, 0.84 and 0.84 % of the height of mean drift at the
     # last frame. Over whole captures, ad-hoc runs from the same frame-0 meshes with the
     # contact guard's sliding and releasing F_d on (flow damping 0.05 then): 2, 3 and 4 edge
@@ -258,6 +277,9 @@ class TrackerSettings:
             raise ValueError(f"anchor_weight={self.anchor_weight!r}: expected a weight >= 0")
         if int(self.inertia_rings) < 1:
             raise ValueError(f"inertia_rings={self.inertia_rings!r}: expected 1 or more rings")
+        if int(self.photometric_every) < 1:
+            raise ValueError(f"photometric_every={self.photometric_every!r}: expected 1 or more "
+                             "iterations")
         if self.warm_start not in WARM_STARTS:
             raise ValueError(f"warm_start={self.warm_start!r}: expected one of "
                              f"{', '.join(WARM_STARTS)}")
@@ -568,7 +590,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
                        visibility={"scale": settings.visibility_scale},
                        photometric_smoothing=settings.photometric_smoothing,
                        drift_dead_zone=settings.drift_dead_zone,
-                       drift_normal=settings.drift_normal, inertia_rotations=rotations)
+                       drift_normal=settings.drift_normal, inertia_rotations=rotations,
+                       photometric_every=settings.photometric_every)
     callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
     # warm start (see TrackerSettings.warm_start): the frame's deformation starts from the
     # flow's prediction, through the integrator's fold and contact guards

@@ -128,7 +128,7 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     e.tracking.classify_motion, e.tracking.stiffen = False, 3.5
     e.tracking.flow_support, e.tracking.drift_normal = 0.0, False
     e.tracking.warm_start, e.tracking.anchor_weight = True, 1.5
-    e.tracking.inertia_rotation = False
+    e.tracking.inertia_rotation, e.tracking.photometric_every = False, 1
     e.initial.normal_search = 0.0
     e.silhouette.method, e.silhouette.key = 'CHROMA', 'BLUE'
     s = tracker_settings(e)
@@ -137,6 +137,7 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     assert (s.flow_support, s.drift_normal, s.warm_start) == (0.0, False, "flow")
     assert s.anchor_weight == 1.5 and s.initial_search == 0.0
     assert s.inertia_rotation is False and TrackerSettings().inertia_rotation is True
+    assert s.photometric_every == 1 and TrackerSettings().photometric_every == 2
     assert (silhouette_settings(e).method, silhouette_settings(e).key) == ("chroma", "blue")
     assert "silhouette" in EMC_PG_settings.bl_rna.properties
 

@@ -195,6 +195,41 @@ def test_force_model_hands_the_rotations_to_inertia(scene):
         np.testing.assert_allclose(raw["inertia"], 2 * (predict(cur, prev, rot) - cur), atol=1e-12)
 
 
+def test_force_model_evaluates_f_e_at_its_rate(scene):
+    """photometric_every = k: F_e is evaluated afresh at a refresh and then at every k-th
+    call; the calls between return the last evaluation. The other forces are evaluated at
+    every call."""
+    from elastic_mesh_capture.core.deform import ForceModel
+
+    V, F = icosphere(3, 1.02)
+    V2 = V * 1.01 + [0.004, -0.003, 0.002]
+    w = ForceWeights(alpha=0.2, beta=0.0, gamma=0.15, delta=0.0, epsilon=0.0, zeta=0.0)
+
+    def fresh(Vq, state):
+        raw, _ = ForceModel(F, V, scene, w).forces(Vq, state)
+        return raw
+
+    model = ForceModel(F, V, scene, w, photometric_every=2)
+    st = model.refresh(V)
+    first, _ = model.forces(V, st)
+    second, _ = model.forces(V2, st)            # F_e reused: V's, not V2's
+    third, _ = model.forces(V2, st)             # the rate's next evaluation
+    at_v2 = fresh(V2, st)
+    np.testing.assert_array_equal(second["photometric"], first["photometric"])
+    assert not np.allclose(at_v2["photometric"], first["photometric"])
+    np.testing.assert_allclose(second["smoothness"], at_v2["smoothness"], atol=1e-12)
+    np.testing.assert_allclose(third["photometric"], at_v2["photometric"], atol=1e-12)
+    st2 = model.refresh(V2)                     # a refresh evaluates afresh
+    fourth, _ = model.forces(V2, st2)
+    np.testing.assert_allclose(fourth["photometric"], fresh(V2, st2)["photometric"], atol=1e-12)
+    every1 = ForceModel(F, V, scene, w)
+    every1.forces(V, st)
+    again, _ = every1.forces(V2, st)
+    np.testing.assert_allclose(again["photometric"], at_v2["photometric"], atol=1e-12)
+    with pytest.raises(ValueError, match="photometric_every=0: expected 1 or more"):
+        ForceModel(F, V, scene, w, photometric_every=0)
+
+
 def test_local_rotations_of_a_translation_or_standstill_are_identity():
     V, F = icosphere(2)
     N2 = ring_neighbourhood(edges(F), len(V), 2)

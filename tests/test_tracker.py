@@ -209,6 +209,27 @@ def test_inertia_turns_with_the_surface_from_the_second_tracked_frame(capture, m
         tracker.TrackerSettings(inertia_rings=0)
 
 
+def test_the_photometric_rate_reaches_the_force_model(capture, monkeypatch):
+    """photometric_every (2 by default) is handed to every tracked frame's ForceModel; 0 is an
+    error naming the setting."""
+    loader = FrameLoader(capture)
+    rates = []
+
+    class Spy(tracker.ForceModel):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            rates.append(self.photometric_every)
+
+    monkeypatch.setattr(tracker, "ForceModel", Spy)
+    short = IntegratorSettings(max_iterations=2)
+    assert tracker.TrackerSettings().photometric_every == 2
+    list(tracker.track(loader.frame, [0, 1], _settings(integrator=short)))
+    list(tracker.track(loader.frame, [0, 1], _settings(integrator=short, photometric_every=1)))
+    assert rates == [2, 1]
+    with pytest.raises(ValueError, match="photometric_every=0"):
+        tracker.TrackerSettings(photometric_every=0)
+
+
 def test_a_negative_first_frame_texture_weight_is_an_error():
     with pytest.raises(ValueError, match="anchor_weight=-1"):
         tracker.TrackerSettings(anchor_weight=-1.0)

@@ -578,9 +578,9 @@ CAPTURE_VARIANTS = {
     "flow damping 0.05": ["flow_damping=0.05"],
     "contact guard without sliding or releasing": ["integrator.collision_slide=0",
                                                    "integrator.collision_release="],
-    "drift dead zone 2": ["drift_dead_zone=2"],
     "the paper's Eq. (3): no first-frame textures": ["anchor_weight=0"],
     "the paper's Eq. (10): inertia along straight lines": ["inertia_rotation=off"],
+    "the paper's loop: F_e at every iteration": ["photometric_every=1"],
 }
 
 
