@@ -171,6 +171,12 @@ class TrackerSettings:
     # (1.26, 1.16, 1.18, 1.08, 1.02) and refreshing visibility every 10 iterations instead of
     # 5 (1.05, 1.10, 1.02, 1.02, 1.21). One frame of the scale capture, both rates in one
     # process: 0.87 times the time of 1 at 14,735 vertices (3 repeats), 0.71 at 34,139 (2).
+    # BENCHMARKS.md at a555f1e (this default; its variant "the paper's loop" is 1), worst-frame
+    # drift 2 against 1: the sample 0.49 / 0.48 %, kimono-full 0.95 / 0.97 %, crossing-full
+    # 1.07 / 1.16 %. Those crossing-full figures differ from the ad-hoc ones above only by
+    # 46c2c28, which changed the inertia rotations by 7e-13: from the unjittered frame-0 mesh,
+    # 2 gives 0.96 % with the rotations before it and 1.07 % after (ad hoc; the frames agree
+    # to 0.01 % up to frame 10). Crossing-full's worst frame is that sensitive.
     photometric_every: int = 2
     # Mean edge lengths around a flow line's end where F_d is zero (core.forces.drift). The
     # geometric motion flow is uncertain along the surface by about half the motion; with no
