@@ -294,7 +294,8 @@ class ForceModel:
         self.photometric_every = int(photometric_every)
         if self.photometric_every < 1:
             raise ValueError(f"photometric_every={photometric_every}: expected 1 or more iterations")
-        self._pe_cache = None        # (state, F_e, E_e, age) of the last evaluation
+        self._pe_last = None         # (state, F_e, E_e) of F_e's last evaluation
+        self._pe_age = 0             # calls of forces() since then, that one included
         self.drift_dead_zone = float(drift_dead_zone) * self.edge_length
         self.drift_normal = bool(drift_normal)
         self._ring_mean = None
@@ -368,17 +369,17 @@ class ForceModel:
         normals = vertex_normals(V, self.F)
         if w["photometric"]:
             t0 = time.perf_counter()
-            c = self._pe_cache
-            if c is not None and c[0] is state and c[3] < self.photometric_every:
-                out["photometric"], extra["E_e"] = c[1], c[2]
-                self._pe_cache = (state, c[1], c[2], c[3] + 1)
+            last = self._pe_last
+            if last is not None and last[0] is state and self._pe_age < self.photometric_every:
+                out["photometric"], extra["E_e"] = last[1], last[2]
+                self._pe_age += 1
             else:
                 out["photometric"], extra["E_e"] = _pe.photometric_force(
                     V, normals, self.frame.views, state.visible, self.edge_length,
                     reference=self.reference, **self.photometric_kw)
                 if self.photometric_smoothing > 0:
                     out["photometric"] = self.smooth(out["photometric"], self.photometric_smoothing)
-                self._pe_cache = (state, out["photometric"], extra["E_e"], 1)
+                self._pe_last, self._pe_age = (state, out["photometric"], extra["E_e"]), 1
             self._time("photometric", t0)
         if w["silhouette"]:
             t0 = time.perf_counter()

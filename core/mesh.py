@@ -17,9 +17,8 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 __all__ = [
     "MeshError", "icosphere", "edges", "edge_faces", "vertex_adjacency", "ring_neighbourhood",
-    "face_normals",
-    "face_areas", "vertex_normals", "edge_lengths", "is_watertight", "is_manifold",
-    "euler_characteristic", "structural_springs", "flex_springs", "spring_lengths",
+    "face_normals", "face_areas", "vertex_normals", "edge_lengths", "is_watertight",
+    "is_manifold", "euler_characteristic", "structural_springs", "flex_springs", "spring_lengths",
     "geodesic_distances", "self_intersections", "intersecting_pairs", "untangle",
     "remove_unreferenced",
     "mesh_volume", "bounding_box",
