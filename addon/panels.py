@@ -226,6 +226,8 @@ class EMC_PT_track_settings(_Stage, bpy.types.Panel):
         col.prop(t, "visibility_scale")
         col.prop(t, "flow_hull_resolution")
         col.prop(t, "flow_support")
+        col.prop(t, "flow_support_next")
+        col.prop(t, "visibility_erode")
         col.prop(t, "drift_normal")
         col.prop(t, "warm_start")
         col.prop(t, "anchor_weight")

@@ -169,6 +169,20 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
                     "neighbours in the motion flow instead of being pulled onto the hull; 0 "
                     "registers every vertex (the paper's plain registration)",
         default=0.15, min=0.0, soft_max=2.0, precision=2)
+    flow_support_next: FloatProperty(
+        name="Flow Support at Next Frame",
+        description="Also move with their neighbours the vertices whose constant-velocity "
+                    "prediction lies inside the next frame's visual hull farther than this many "
+                    "of its voxels from its surface (where two parts touch, the hull bridges "
+                    "them); 0 turns it off (the default; measured in BENCHMARKS.md)",
+        default=0.0, min=0.0, soft_max=2.0, precision=2)
+    visibility_erode: IntProperty(
+        name="Visibility Erosion",
+        description="While tracking, a camera stops counting for the vertices within this "
+                    "many rings of a vertex another part of the mesh hides from it, so that "
+                    "photometric patches do not straddle an occluding contour where two parts "
+                    "touch; 0 is the paper's visibility (measured in BENCHMARKS.md)",
+        default=1, min=0, soft_max=3)
     drift_normal: BoolProperty(
         name="Drift Across Surface",
         description="F_d's dead zone takes only its pull along the surface; the pull across "
@@ -382,7 +396,8 @@ def tracker_settings(settings, root=None):
         vertices=int(i.vertices), hull_resolution=int(i.hull_resolution),
         initial_search=_f(i.normal_search),
         hull_tolerance=int(i.hull_tolerance), flow_hull_resolution=int(t.flow_hull_resolution),
-        flow_support=_f(t.flow_support), drift_normal=bool(t.drift_normal),
+        flow_support=_f(t.flow_support), flow_support_next=_f(t.flow_support_next),
+        visibility_erode=int(t.visibility_erode), drift_normal=bool(t.drift_normal),
         warm_start="flow" if t.warm_start else "none", anchor_weight=_f(t.anchor_weight),
         inertia_rotation=bool(t.inertia_rotation), photometric_every=int(t.photometric_every),
         hull_bounds=volume_bounds(i.volume, root) if i.volume is not None else None,

@@ -144,6 +144,25 @@ class TrackerSettings:
     # (core.visual_hull: a floor, the studio's volume); None: found from the silhouettes.
     hull_bounds: list | None = None
     visibility_scale: float = 0.5        # depth maps at this fraction of the image size
+    # C_v eroded by this many rings on the mesh during tracking (core.visibility,
+    # visible_vertices ``erode``; the paper's C_v is 0): a camera no longer counts for a vertex
+    # within that many rings of a vertex it faces but the depth test hides, so that F_e's
+    # patch does not straddle an occluding contour. The depth test ignores occluders nearer
+    # than an edge length in depth, so where two parts touch (crossing's legs from frame 9)
+    # the vertices just under the other leg still "saw" the camera, and F_e dragged them with
+    # the other leg's motion: the legs slid along and twisted about their axes against each
+    # other. The textures of t and of the first frame use the same C_v; frame 0's deformation
+    # does not. Measured ad hoc from the bench's frame-0 meshes at 73f1f81 (worst-frame drift
+    # %, unjittered, jittered seeds 1-3, from the ground truth): crossing-full 0.89, 0.93, 0.78,
+    # 0.71, 0.92 (mean 0.85) against 1.07, 1.08, 1.11, 1.10, 1.03 (mean 1.08) with 0;
+    # kimono-full 0.96, 0.95, 0.99, 1.00, 0.88 (mean 0.96) against 0.95, 1.01, 0.97, 0.90, 0.84
+    # (mean 0.94); the sample 0.50 against 0.49; minimum IoU 0.969 / 0.962 unjittered.
+    # 2 rings: crossing-full 0.80, 0.88, 0.76, 0.75, 0.72, kimono-full 1.00, 0.96, 0.99,
+    # 0.99, 0.93 (1 kept: kimono no better, a smaller departure from the paper's C_v).
+    # Eroding around every vertex the camera does not see (the rim of the silhouette too)
+    # gave crossing-full 0.85, 0.97, 0.85, 1.03, 1.16 and kimono-full 0.98, 1.02, 0.95, 0.97,
+    # 0.94. BENCHMARKS.md, "Whole-capture variants", row "the paper's C_v: no erosion".
+    visibility_erode: int = 1
     drift_form: str = "end"              # see core.forces.drift
     inertia_form: str = "end"            # see core.forces.inertia
     classify_motion: bool = True         # 2.3.1 on/off
@@ -214,6 +233,22 @@ class TrackerSettings:
     # neighbours. 0: every vertex is registered (the paper's plain registration). Measured in
     # BENCHMARKS.md (ablation row "flow support off").
     flow_support: float = 0.15
+    # The same on the hull of t+1, for where the vertices are expected there (Eq. (10)'s
+    # prediction 2 q^t - q^(t-1); core.tracker.flow_support): a vertex predicted inside that
+    # hull farther than this many voxels from its surface will be hidden where two parts
+    # touch, and its nearest hull points are on the surface bridging the contact. 0: off
+    # (the default). On crossing-full's tracked meshes at 73f1f81, frames 10 -> 11 (the legs
+    # touch), the flow's mean error on the legs' vertices within 3 % of the height of the
+    # other leg fell from 6.2 and 6.1 % of the height to 1.2 and 1.4 % with 0.5 voxels
+    # (ad hoc, against the ground truth's motion); BENCHMARKS.md's "Motion flow" tables give
+    # it per capture (column "support at t and t+1"). Tracked (ad hoc, the five starts of
+    # visibility_erode's comment, with visibility_erode=0) crossing-full's mean fell from 1.08 to 1.01 % but
+    # kimono-full's rose from 0.94 to 0.96 %: crossing-full 1.09, 1.01, 0.91, 1.02, 1.03,
+    # kimono-full 0.97, 0.99, 1.03, 0.94, 0.88; with visibility_erode=1 too,
+    # eroding around every unseen vertex (not adopted, see there) crossing-full 1.01, 0.98,
+    # 0.99, 0.94, 1.22, kimono-full 1.04, 0.98, 0.99, 0.99, 0.85.
+    # Row "flow support at t+1 too" in "Whole-capture variants".
+    flow_support_next: float = 0.0
     # F_d's dead zone on its tangential part only (core.forces.drift): the registration is
     # uncertain along the surface, not across it. Measured in BENCHMARKS.md (ablation row
     # "isotropic drift dead zone").
@@ -286,6 +321,11 @@ class TrackerSettings:
         if int(self.photometric_every) < 1:
             raise ValueError(f"photometric_every={self.photometric_every!r}: expected 1 or more "
                              "iterations")
+        if int(self.visibility_erode) < 0:
+            raise ValueError(f"visibility_erode={self.visibility_erode!r}: expected 0 or more rings")
+        if not self.flow_support_next >= 0:
+            raise ValueError(f"flow_support_next={self.flow_support_next!r}: expected 0 (off) or "
+                             "a tolerance in voxels > 0")
         if self.warm_start not in WARM_STARTS:
             raise ValueError(f"warm_start={self.warm_start!r}: expected one of "
                              f"{', '.join(WARM_STARTS)}")
@@ -334,10 +374,11 @@ class _FirstFrameTextures:
     (the mesh of t's mean edge length) changes, so that they and the patches at t+1 sample
     the same grid."""
 
-    def __init__(self, rest, F, frame: Frame, weight: float, visibility_scale: float):
+    def __init__(self, rest, F, frame: Frame, weight: float, visibility_scale: float,
+                 visibility_erode: int = 0):
         self.rest, self.F, self.frame, self.weight = rest, F, frame, float(weight)
         self.normals = vertex_normals(rest, F)
-        self.visible = _visibility(rest, F, frame, visibility_scale)
+        self.visible = _visibility(rest, F, frame, visibility_scale, visibility_erode)
         self._cached = (None, None)
 
     def __call__(self, edge_length: float) -> _pe.TextureStats:
@@ -357,7 +398,8 @@ def first_frame_textures(rest, F, frame: Frame | None, settings: TrackerSettings
     F_e is off or the first frame is missing)."""
     if frame is None or not _uses_first_frame_textures(settings):
         return None
-    return _FirstFrameTextures(rest, F, frame, settings.anchor_weight, settings.visibility_scale)
+    return _FirstFrameTextures(rest, F, frame, settings.anchor_weight, settings.visibility_scale,
+                               settings.visibility_erode)
 
 
 def _frame_iou(V, F, frame: Frame, supersample: int) -> dict:
@@ -466,9 +508,9 @@ def _gradient_strength(V, views, visible) -> np.ndarray:
     return G
 
 
-def _visibility(V, F, frame: Frame, scale: float) -> np.ndarray:
+def _visibility(V, F, frame: Frame, scale: float, erode: int = 0) -> np.ndarray:
     depths = render_depths(V, F, frame.cameras, scale, cull_backfaces=True)
-    return visible_vertices(V, F, frame.cameras, depth_maps=depths)
+    return visible_vertices(V, F, frame.cameras, depth_maps=depths, erode=erode)
 
 
 class _TextureLeader:
@@ -545,7 +587,9 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
                 hull_t = flow_hull(state.frame, settings)       # first tracked frame, or resumed
             stages["visual_hull"] = time.perf_counter() - ts
             ts = time.perf_counter()
-            support, support_info = flow_support(V_t, hull_t, state.frame, settings)
+            support, support_info = flow_support(V_t, hull_t, state.frame, settings,
+                                                 predicted=2.0 * V_t - state.V_prev,
+                                                 hull_next=hull, frame_next=frame)
             starts, ends, _ = motion_flow(V_t, hull[0], faces=F, support=support,
                                           damping=settings.flow_damping)
             stages["motion_flow"] = time.perf_counter() - ts
@@ -567,7 +611,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
         ts = time.perf_counter()
         reference, leader = None, None
         if w.alpha and state.frame is not None:
-            vis_t = _visibility(V_t, F, state.frame, settings.visibility_scale)
+            vis_t = _visibility(V_t, F, state.frame, settings.visibility_scale,
+                                settings.visibility_erode)
             reference = _pe.reference_textures(V_t, vertex_normals(V_t, F), state.frame.views,
                                                vis_t, e)
             if settings.texture_propagation:
@@ -593,7 +638,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     model = ForceModel(F, V_t, frame, w, springs=springs, reference=reference, flow=flow,
                        current=V_t, previous=state.V_prev, drift_form=settings.drift_form,
                        inertia_form=settings.inertia_form,
-                       visibility={"scale": settings.visibility_scale},
+                       visibility={"scale": settings.visibility_scale,
+                                   "erode": settings.visibility_erode},
                        photometric_smoothing=settings.photometric_smoothing,
                        drift_dead_zone=settings.drift_dead_zone,
                        drift_normal=settings.drift_normal, inertia_rotations=rotations,
@@ -633,7 +679,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     return FrameResult(int(frame.number), res.V, diag, flow_hull=hull)
 
 
-def flow_support(V_t, hull_t, frame_t: Frame | None, settings: TrackerSettings):
+def flow_support(V_t, hull_t, frame_t: Frame | None, settings: TrackerSettings,
+                 predicted=None, hull_next=None, frame_next: Frame | None = None):
     """The motion flow's support (:func:`core.motion_flow.hull_support`) for the mesh of ``t``.
 
     Parameters
@@ -645,7 +692,19 @@ def flow_support(V_t, hull_t, frame_t: Frame | None, settings: TrackerSettings):
     frame_t : Frame or None
         The observations at ``t`` (for which vertices are inside every silhouette).
     settings : TrackerSettings
-        ``flow_support`` (voxels of the flow hull; 0 turns it off) and ``flow_hull_resolution``.
+        ``flow_support`` (voxels of the flow hull; 0 turns it off), ``flow_support_next``
+        (likewise, for the hull of ``t+1``) and ``flow_hull_resolution``.
+    predicted : (n, 3) float64, optional
+        Where the vertices are expected at ``t+1`` (the tracker passes Eq. (10)'s
+        constant-velocity prediction ``2 q^t - q^(t-1)``). With ``hull_next`` and
+        ``frame_next`` and ``flow_support_next > 0``, a vertex also loses its support when
+        that position lies inside the hull of ``t+1`` farther than ``flow_support_next``
+        voxels from its surface: it will be hidden inside the hull there (two legs that
+        touch), so its nearest hull points are on the surface that bridges the contact.
+    hull_next : (V, F) pair, optional
+        The flow hull of ``t+1``.
+    frame_next : Frame, optional
+        The observations at ``t+1``.
 
     Returns
     -------
@@ -654,14 +713,28 @@ def flow_support(V_t, hull_t, frame_t: Frame | None, settings: TrackerSettings):
     info : float, str or None
         The supported fraction, or why the support is off (None when it is turned off).
     """
-    if not settings.flow_support > 0:
-        return None, None
-    if hull_t is None or frame_t is None:
-        return None, "off: the frame of t is not available"
-    voxel = float(np.ptp(hull_t[0], axis=0).max()) / settings.flow_hull_resolution
-    support, frac = hull_support(V_t, hull_t[0], hull_t[1], settings.flow_support * voxel,
-                                 inside=_inside_silhouettes(V_t, frame_t))
-    return support, (round(frac, 4) if support is not None else f"off: only {frac:.1%} supported")
+    support, info = None, None
+    if settings.flow_support > 0:
+        if hull_t is None or frame_t is None:
+            info = "off: the frame of t is not available"
+        else:
+            support, frac = _support_on(V_t, hull_t, frame_t, settings.flow_support, settings)
+            info = round(frac, 4) if support is not None else f"off: only {frac:.1%} supported"
+    if (settings.flow_support_next > 0 and predicted is not None and hull_next is not None
+            and frame_next is not None):
+        nxt, _ = _support_on(np.asarray(predicted, np.float64), hull_next, frame_next,
+                             settings.flow_support_next, settings)
+        if nxt is not None:
+            support = nxt if support is None else support * nxt
+            info = round(float(support.mean()), 4)
+    return support, info
+
+
+def _support_on(X, hull, frame: Frame, voxels: float, settings: TrackerSettings):
+    """:func:`core.motion_flow.hull_support` of ``X`` on ``hull`` with a tolerance of
+    ``voxels`` voxels of the flow hull."""
+    voxel = float(np.ptp(hull[0], axis=0).max()) / settings.flow_hull_resolution
+    return hull_support(X, hull[0], hull[1], voxels * voxel, inside=_inside_silhouettes(X, frame))
 
 
 def _inside_silhouettes(V, frame: Frame):

@@ -20,7 +20,14 @@ Choices the paper leaves open, decided here:
   resolution pixel coordinates ``((x + 0.5) / scale - 0.5, (y + 0.5) / scale - 0.5)``.
 * **Visibility** C_v (:func:`visible_vertices`): a vertex is seen by a camera when it projects
   into the image in front of the camera, its depth is at most the depth map's at its (nearest)
-  pixel plus a tolerance, and (optionally) its normal faces the camera.
+  pixel plus a tolerance, and (optionally) its normal faces the camera. The tolerance lets an
+  occluder nearer than about one edge length in depth go unnoticed, so where two parts of the
+  mesh touch (crossing legs), vertices under the other part still count as seen; ``erode``
+  (the tracker's ``visibility_erode``) then drops a camera from every vertex within that many
+  rings of a vertex the camera faces but the depth test hides (occluded by another part of
+  the mesh), so that a vertex's photometric patch, which spans about its 1-ring, does not
+  straddle an occluding contour. Vertices next to back faces (the rim of the silhouette) keep
+  the camera: eroding from every unseen vertex tracked worse (core.tracker, visibility_erode).
 * **Contour generators** (:func:`contour_generators`): a vertex on an edge between a
   front-facing and a back-facing face (the classical definition) whose projection lies within
   ``radius`` pixels of the boundary of the rendered mesh silhouette S_m,c (the paper asks for
@@ -33,7 +40,7 @@ from typing import Sequence
 import numpy as np
 
 from .capture import Camera, project_points
-from .mesh import _as_F, _as_V, edge_faces, edges
+from .mesh import _as_F, _as_V, edge_faces, edges, vertex_adjacency
 
 __all__ = ["render", "render_depth", "render_depths", "render_face_ids", "mesh_silhouette",
            "visible_vertices",
@@ -244,7 +251,7 @@ def _vertex_normals(V, F):
 
 def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance: float = 1.0,
                      scale: float = 1.0, min_cos: float | None = 0.0, normals=None,
-                     cull_backfaces: bool = False) -> np.ndarray:
+                     cull_backfaces: bool = False, erode: int = 0) -> np.ndarray:
     """Which cameras see each vertex: the sets C_v as an (n, n_cams) boolean matrix.
 
     Vertex ``v`` is visible in camera ``c`` when
@@ -279,6 +286,11 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
         Vertex normals (default: area-weighted, :func:`core.mesh.vertex_normals`).
     cull_backfaces : bool
         Passed to :func:`render` (safe for closed outward meshes; ~2x faster).
+    erode : int
+        Rings of erosion on the mesh (default 0: none): after the tests above, camera ``c``
+        is dropped from every vertex within ``erode`` edges of a vertex that faces ``c`` but
+        fails the depth test (see the module docstring). With ``min_cos=None`` every vertex
+        that fails the depth test counts.
 
     Returns
     -------
@@ -291,6 +303,7 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
         raise ValueError(f"{len(depth_maps)} depth maps given for {len(cameras)} cameras")
     n = len(V)
     out = np.zeros((n, len(cameras)), dtype=bool)
+    hidden = np.zeros((n, len(cameras)), dtype=bool)
     base_tol = tolerance * _mean_edge_length(V, F)
     if min_cos is not None and normals is None:
         normals = _vertex_normals(V, F)
@@ -309,11 +322,23 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
         tol = base_tol + z[idx] / (min(cam.fx, cam.fy) * s)
         dmap = D[py[idx].astype(np.int64), px[idx].astype(np.int64)]
         ok = z[idx] <= dmap + tol
+        occluded = ~ok                 # behind another part of the mesh
         if min_cos is not None:
             to_cam = cam.center - V[idx]
             cos = np.einsum("ij,ij->i", normals[idx], to_cam) / np.linalg.norm(to_cam, axis=1)
-            ok &= cos >= min_cos
+            facing = cos >= min_cos
+            ok &= facing
+            occluded &= facing         # a back face is hidden by its own side, not occluded
         out[idx[ok], ci] = True
+        hidden[idx[occluded], ci] = True
+    if int(erode) < 0:
+        raise ValueError(f"erode={erode}: expected 0 or more rings")
+    if int(erode) and n:
+        A = vertex_adjacency(F, n)
+        hid = hidden
+        for _ in range(int(erode)):
+            hid = hid | (np.asarray(A @ hid.astype(np.float32)) > 0)
+        out &= ~hid
     return out
 
 

@@ -130,6 +130,7 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     e.tracking.warm_start, e.tracking.anchor_weight = True, 1.5
     e.tracking.inertia_rotation, e.tracking.photometric_every = False, 1
     e.initial.normal_search = 0.0
+    e.tracking.flow_support_next, e.tracking.visibility_erode = 0.5, 0
     e.silhouette.method, e.silhouette.key = 'CHROMA', 'BLUE'
     s = tracker_settings(e)
     assert (s.weights.zeta, s.integrator.max_iterations, s.vertices) == (0.0, 7, 333)
@@ -138,6 +139,8 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     assert s.anchor_weight == 1.5 and s.initial_search == 0.0
     assert s.inertia_rotation is False and TrackerSettings().inertia_rotation is True
     assert s.photometric_every == 1 and TrackerSettings().photometric_every == 2
+    assert (s.flow_support_next, s.visibility_erode) == (0.5, 0)
+    assert TrackerSettings().visibility_erode == 1
     assert (silhouette_settings(e).method, silhouette_settings(e).key) == ("chroma", "blue")
     assert "silhouette" in EMC_PG_settings.bl_rna.properties
 

@@ -265,3 +265,67 @@ def test_frame_zero_reports_and_removes_pairs_the_hull_remesh_made(capture, fold
     assert d["self_intersections"] == 0
     monkeypatch.setattr(remesh._Surface, "project", folding_projection)
     assert tracker.initial_state(frame, _settings())[2]["hull_pairs_repaired"] == 0
+
+
+def test_flow_support_on_the_hull_of_t_plus_1(capture):
+    """flow_support_next: a vertex whose predicted position lies deep inside the hull of t+1
+    loses its support; on its surface it keeps it; 0 (the default) ignores the prediction."""
+    loader = FrameLoader(capture)
+    f0, f1 = loader.frame(0), loader.frame(1)
+    s = _settings()
+    assert s.flow_support_next == 0.0
+    hull0, hull1 = tracker.flow_hull(f0, s), tracker.flow_hull(f1, s)
+    X = hull0[0]
+    base, _ = tracker.flow_support(X, hull0, f0, s)
+    assert base is not None and base.mean() > 0.9          # the hull's own vertices are on it
+    c = hull1[0].mean(axis=0)
+    deep = np.arange(len(X)) % 2 == 0
+    predicted = hull1[0][np.argmin(((X[:, None] - hull1[0][None]) ** 2).sum(-1), axis=1)]
+    predicted[deep] = c + 0.3 * (predicted[deep] - c)      # well inside the hull of t+1
+    kw = dict(predicted=predicted, hull_next=hull1, frame_next=f1)
+    off, _ = tracker.flow_support(X, hull0, f0, s, **kw)
+    np.testing.assert_array_equal(off, base)
+    on, frac = tracker.flow_support(X, hull0, f0, _settings(flow_support_next=0.5), **kw)
+    assert not on[deep].any()
+    np.testing.assert_array_equal(on[~deep], base[~deep])
+    assert frac == pytest.approx(on.mean(), abs=1e-4)
+    with pytest.raises(ValueError, match="flow_support_next=-1"):
+        tracker.TrackerSettings(flow_support_next=-1.0)
+
+
+def test_contact_options_reach_the_frame(capture, monkeypatch):
+    """flow_support_next gets Eq. (10)'s prediction 2 q^t - q^(t-1) and the hull of t+1;
+    visibility_erode reaches every visibility of a tracked frame (the force model's C_v, the
+    textures of t and of the first frame)."""
+    loader = FrameLoader(capture)
+    calls, erodes = [], []
+    real_support, real_vis = tracker.flow_support, tracker.visible_vertices
+
+    def support_spy(V_t, hull_t, frame_t, settings, **kw):
+        calls.append((np.array(V_t), kw))
+        return real_support(V_t, hull_t, frame_t, settings, **kw)
+
+    def vis_spy(*a, erode=0, **kw):
+        erodes.append(erode)
+        return real_vis(*a, erode=erode, **kw)
+
+    class Spy(tracker.ForceModel):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            erodes.append(("model", self.visibility_kw.get("erode")))
+
+    monkeypatch.setattr(tracker, "flow_support", support_spy)
+    monkeypatch.setattr(tracker, "visible_vertices", vis_spy)
+    monkeypatch.setattr(tracker, "ForceModel", Spy)
+    short = IntegratorSettings(max_iterations=2)
+    res = list(tracker.track(loader.frame, [0, 1, 2], _settings(
+        integrator=short, flow_support_next=0.5, visibility_erode=1)))
+    assert len(calls) == 2
+    V1, kw = calls[1]
+    np.testing.assert_array_equal(V1, res[1].V)
+    np.testing.assert_allclose(kw["predicted"], 2.0 * res[1].V - res[0].V)
+    assert kw["frame_next"].number == 2 and len(kw["hull_next"]) == 2
+    assert erodes and all(e == 1 or e == ("model", 1) for e in erodes)
+    assert erodes.count(("model", 1)) == 2
+    with pytest.raises(ValueError, match="visibility_erode=-1"):
+        tracker.TrackerSettings(visibility_erode=-1)

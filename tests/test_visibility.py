@@ -201,3 +201,39 @@ def test_errors():
         VIS.visible_vertices(V, F, [cam], depth_maps=[np.zeros((2, 2)), np.zeros((2, 2))])
     with pytest.raises(ValueError, match="'cam'"):
         VIS.visible_vertices(V, F, [cam], depth_maps=[np.zeros((240, 100))])
+
+
+def test_erode_drops_a_camera_next_to_an_occluding_contour_not_at_the_rim():
+    # a small sphere touching the big one: vertices just under it lie within the depth
+    # tolerance (one edge length) of its surface, so the plain test counts them as seen
+    V, F = M.icosphere(4)
+    small_V, small_F = M.icosphere(2, radius=0.3)
+    cam = look_at([6.0, 0, 0])
+    c = np.array([1.3, 0.0, 0.0])
+    Vall = np.vstack([V, small_V + c])
+    Fall = np.vstack([F, small_F + len(V)])
+    d = cam.center - V
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t = np.einsum("ij,ij->i", c - V, d)
+    shadowed = (np.linalg.norm(V + t[:, None] * d - c, axis=1) < 0.3) & (t > 0)
+    plain = VIS.visible_vertices(Vall, Fall, [cam])
+    eroded = VIS.visible_vertices(Vall, Fall, [cam], erode=1)
+    assert plain[: len(V)][shadowed, 0].any()
+    assert not eroded[: len(V)][shadowed, 0].any()
+    # exactly one ring of erosion around the occluded vertices (facing the camera, failing the
+    # depth test); the rim of the silhouette, next to back faces, keeps the camera
+    A = M.vertex_adjacency(Fall, len(Vall))
+    facing = np.einsum("ij,ij->i", M.vertex_normals(Vall, Fall), cam.center - Vall) >= 0
+    no_depth = VIS.visible_vertices(Vall, Fall, [cam], min_cos=None)[:, 0]
+    occluded = facing & ~no_depth
+    assert occluded[: len(V)][shadowed].sum() > 20
+    near = np.asarray(A @ occluded.astype(float)).ravel() > 0
+    assert np.array_equal(eroded[:, 0], plain[:, 0] & ~(occluded | near))
+    rim = plain[:, 0] & (np.asarray(A @ (~facing).astype(float)).ravel() > 0) & ~near
+    assert rim.sum() > 20 and eroded[rim, 0].all()
+    # the vertex facing the camera, far from any contour, keeps it; 0 rings is the plain test
+    clear = int(np.argmax(V @ [0.8, 0.6, 0.0]))      # 37 degrees off the blocker's axis
+    assert eroded[clear, 0]
+    assert np.array_equal(VIS.visible_vertices(Vall, Fall, [cam], erode=0), plain)
+    with pytest.raises(ValueError, match="erode"):
+        VIS.visible_vertices(Vall, Fall, [cam], erode=-1)

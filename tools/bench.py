@@ -489,9 +489,13 @@ def flow_accuracy(data: CaptureData, frames, Vs, F, binding, settings, pairs: in
 
     st = settings if settings.flow_support > 0 else dataclasses.replace(
         settings, flow_support=T.TrackerSettings().flow_support)
+    # the support on the hull of t+1 too (TrackerSettings.flow_support_next), at the run's
+    # tolerance, or at FLOW_SUPPORT_NEXT when the run has it off
+    st_next = dataclasses.replace(st, flow_support_next=st.flow_support_next or FLOW_SUPPORT_NEXT)
     labels = vertex_parts(binding, data)
     idx = sorted(set(np.linspace(0, len(Vs) - 2, pairs).round().astype(int))) if len(Vs) > 1 else []
-    acc = {nm: {"motion": [], "plain": [], "support": [], "supported": []} for nm in data.part_names}
+    acc = {nm: {"motion": [], "plain": [], "support": [], "support_next": [], "supported": [],
+                "supported_next": []} for nm in data.part_names}
     for i in idx:
         f0, f1 = frames[i], frames[i + 1]
         fr0, fr1 = data.frame(f0), data.frame(f1)
@@ -502,6 +506,11 @@ def flow_accuracy(data: CaptureData, frames, Vs, F, binding, settings, pairs: in
         kw = {"faces": F, "damping": st.flow_damping}
         ends = {"plain": motion_flow(X, hull1[0], **kw)[1]}
         ends["support"] = ends["plain"] if sup is None else motion_flow(X, hull1[0], support=sup, **kw)[1]
+        predicted = 2.0 * X - Vs[i - 1] if i > 0 else X        # the tracker's: V_prev = V at the start
+        sup_n, _ = T.flow_support(X, hull0, fr0, st_next, predicted=predicted, hull_next=hull1,
+                                  frame_next=fr1)
+        ends["support_next"] = (ends["plain"] if sup_n is None
+                                else motion_flow(X, hull1[0], support=sup_n, **kw)[1])
         for p, nm in enumerate(data.part_names):
             sel = labels == p
             if not sel.any():
@@ -510,10 +519,11 @@ def flow_accuracy(data: CaptureData, frames, Vs, F, binding, settings, pairs: in
             for k, e in ends.items():
                 acc[nm][k].append(float(np.linalg.norm((e - X)[sel] - g[sel], axis=1).mean()))
             acc[nm]["supported"].append(float(sup[sel].mean()) if sup is not None else 1.0)
-    rows = {nm: {k: float(np.mean(v)) / (1.0 if k == "supported" else data.height) for k, v in d.items()}
-            for nm, d in acc.items() if d["motion"]}
+            acc[nm]["supported_next"].append(float(sup_n[sel].mean()) if sup_n is not None else 1.0)
+    rows = {nm: {k: float(np.mean(v)) / (1.0 if k.startswith("supported") else data.height)
+                 for k, v in d.items()} for nm, d in acc.items() if d["motion"]}
     return {"pairs": [[int(frames[i]), int(frames[i + 1])] for i in idx], "parts": rows,
-            "tolerance_voxels": st.flow_support}
+            "tolerance_voxels": st.flow_support, "tolerance_next_voxels": st_next.flow_support_next}
 
 
 def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print) -> dict:
@@ -572,6 +582,8 @@ def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print
 #: Whole-capture variants of the tracker (``--set`` strings), each run on every benchmarked
 #: capture from its frame-0 mesh: choices whose effect builds up over a capture, which the
 #: five-frame ablations cannot show.
+FLOW_SUPPORT_NEXT = 0.5      # voxels: flow_accuracy's "support at t and t+1" when the run has it off
+
 CAPTURE_VARIANTS = {
     "warm start from the flow": ["warm_start=flow"],
     "warm start from the flow, 25 iterations": ["warm_start=flow", "integrator.max_iterations=25"],
@@ -581,6 +593,8 @@ CAPTURE_VARIANTS = {
     "the paper's Eq. (3): no first-frame textures": ["anchor_weight=0"],
     "the paper's Eq. (10): inertia along straight lines": ["inertia_rotation=off"],
     "the paper's loop: F_e at every iteration": ["photometric_every=1"],
+    "the paper's C_v: no erosion": ["visibility_erode=0"],
+    "flow support at t+1 too": [f"flow_support_next={FLOW_SUPPORT_NEXT}"],
 }
 
 
@@ -1035,12 +1049,20 @@ def flow_table(flow: dict) -> list[str]:
          f"(frame pairs {pairs}; mean over vertices and pairs, / height): registering every vertex "
          f"(the paper) and with the support (vertices inside the hull of t and more than "
          f"{flow['tolerance_voxels']} voxels from its surface move with their neighbours; "
-         "core.motion_flow). *Not moving* is the error of a flow of zero.", "",
-         "| part | GT motion (= not moving) | flow error, every vertex | flow error, with support | vertices with support |",
-         "|---|---|---|---|---|"]
+         "core.motion_flow). *Not moving* is the error of a flow of zero.", ""]
+    nxt = "support_next" in next(iter(flow["parts"].values()), {})
+    if nxt:
+        L[-2] += (f" *Support at t and t+1* also drops the vertices whose predicted position "
+                  f"(2 q^t - q^(t-1)) lies inside the hull of t+1 more than "
+                  f"{flow['tolerance_next_voxels']} voxels from its surface "
+                  "(`flow_support_next`; off by default).")
+    L += ["| part | GT motion (= not moving) | flow error, every vertex | flow error, with support | "
+          "vertices with support |" + (" flow error, support at t and t+1 | vertices with it |" if nxt else ""),
+          "|---|---|---|---|---|" + ("---|---|" if nxt else "")]
     for nm, r in flow["parts"].items():
         L.append(f"| {nm} | {_pct(r['motion'])} | {_pct(r['plain'])} | {_pct(r['support'])} | "
-                 f"{r['supported'] * 100:.0f} % |")
+                 f"{r['supported'] * 100:.0f} % |"
+                 + (f" {_pct(r['support_next'])} | {r['supported_next'] * 100:.0f} % |" if nxt else ""))
     return L
 
 
