@@ -305,6 +305,7 @@ class ForceModel:
         self.scale_free_springs = bool(scale_free_springs)
         self._rings = None
         self._topology = None
+        self._adjacency = None         # vertex_adjacency of F, for the eroded C_v (refresh)
         self.timings: dict[str, list] = {}
         w = self.weights.as_dict()
         if w["drift"] and flow is None:
@@ -347,6 +348,11 @@ class ForceModel:
         scale = self.visibility_kw.get("scale", 1.0)
         depths = render_depths(V, self.F, cams, scale, cull_backfaces=True)
         kw = {k: v for k, v in self.visibility_kw.items() if k != "scale"}
+        if kw.get("erode"):
+            if self._adjacency is None:      # the fixed topology's, once per model
+                from .mesh import vertex_adjacency
+                self._adjacency = vertex_adjacency(self.F, len(V))
+            kw["adjacency"] = self._adjacency
         vis = visible_vertices(V, self.F, cams, depth_maps=depths, **kw)
         contour = None
         if self.weights.beta:

@@ -251,7 +251,7 @@ def _vertex_normals(V, F):
 
 def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance: float = 1.0,
                      scale: float = 1.0, min_cos: float | None = 0.0, normals=None,
-                     cull_backfaces: bool = False, erode: int = 0) -> np.ndarray:
+                     cull_backfaces: bool = False, erode: int = 0, adjacency=None) -> np.ndarray:
     """Which cameras see each vertex: the sets C_v as an (n, n_cams) boolean matrix.
 
     Vertex ``v`` is visible in camera ``c`` when
@@ -291,6 +291,9 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
         is dropped from every vertex within ``erode`` edges of a vertex that faces ``c`` but
         fails the depth test (see the module docstring). With ``min_cos=None`` every vertex
         that fails the depth test counts.
+    adjacency : (n, n) sparse matrix, optional
+        :func:`core.mesh.vertex_adjacency` of ``F``, for ``erode`` (pass it when the topology
+        is fixed and the test repeats; built here otherwise).
 
     Returns
     -------
@@ -301,6 +304,8 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
     cameras = list(cameras)
     if depth_maps is not None and len(depth_maps) != len(cameras):
         raise ValueError(f"{len(depth_maps)} depth maps given for {len(cameras)} cameras")
+    if int(erode) < 0:
+        raise ValueError(f"erode={erode}: expected 0 or more rings")
     n = len(V)
     out = np.zeros((n, len(cameras)), dtype=bool)
     hidden = np.zeros((n, len(cameras)), dtype=bool)
@@ -331,10 +336,8 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
             occluded &= facing         # a back face is hidden by its own side, not occluded
         out[idx[ok], ci] = True
         hidden[idx[occluded], ci] = True
-    if int(erode) < 0:
-        raise ValueError(f"erode={erode}: expected 0 or more rings")
     if int(erode) and n:
-        A = vertex_adjacency(F, n)
+        A = vertex_adjacency(F, n) if adjacency is None else adjacency
         hid = hidden
         for _ in range(int(erode)):
             hid = hid | (np.asarray(A @ hid.astype(np.float32)) > 0)
