@@ -528,6 +528,7 @@ class _TextureLeader:
         self.graph = _cls.surface_graph(V_t, F)
         self._state_id = None
         self.significant = np.zeros(len(V_t), bool)
+        self._plan = None
         self.counts = []
 
     def __call__(self, V, Ft, raw, state, extra):
@@ -541,10 +542,14 @@ class _TextureLeader:
                 gmin = _cls.min_gradient_strength(G1, state.visible, self.G_t, self.vis_t)
                 self.significant = _cls.texture_significance(gmin, E_e, self.settings.texture_threshold)
             self.counts.append(int(self.significant.sum()))
-        if not self.significant.any():
+            # the significant set changes only here, so Eq. (14)'s geodesic neighbourhoods too
+            self._plan = (_cls.propagation_plan(self.significant, V, self.F, self.radius,
+                                                unit=self.unit, graph=self.graph)
+                          if self.significant.any() else None)
+        if self._plan is None:
             return Ft
         return _cls.propagate_forces(Ft, self.significant, V, self.F, self.radius,
-                                     unit=self.unit, graph=self.graph)
+                                     unit=self.unit, graph=self.graph, plan=self._plan)
 
 
 def track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0: Springs,
