@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from elastic_mesh_capture.core.classify import (ClassifyError, classify_motion, fit_rigid,
-                                                min_gradient_strength, propagate_forces, rigidify,
-                                                stiffen_springs, surface_graph,
+                                                min_gradient_strength, propagate_forces,
+                                                propagation_plan, rigidify, stiffen_springs,
+                                                surface_graph,
                                                 texture_significance)
 from elastic_mesh_capture.core.mesh import edges, geodesic_distances, icosphere
 
@@ -168,6 +169,36 @@ def test_propagate_forces_eq14():
     np.testing.assert_allclose(out[j], w * Fp[s] + (1 - w) * Fp[j], atol=1e-12)
     # nothing significant: unchanged
     np.testing.assert_array_equal(propagate_forces(Fp, np.zeros(n, bool), V, F, radius), Fp)
+
+
+def test_propagation_plan_reused_for_new_forces():
+    """The tracker computes the plan once per significant set and reuses it while the forces
+    change: the result equals propagating without a plan, bit for bit."""
+    V, F = icosphere(3)
+    n = len(V)
+    rng = np.random.default_rng(2)
+    sig = np.zeros(n, bool)
+    sig[rng.choice(n, 40, replace=False)] = True
+    G = surface_graph(V, F)
+    radius = 3 * G.data.mean()
+    plan = propagation_plan(sig, V, F, radius, graph=G)
+    for _ in range(3):
+        Fp = rng.normal(size=(n, 3))
+        out, src = propagate_forces(Fp, sig, V, F, radius, graph=G, plan=plan, return_sources=True)
+        ref, ref_src = propagate_forces(Fp, sig, V, F, radius, graph=G, return_sources=True)
+        np.testing.assert_array_equal(out, ref)
+        np.testing.assert_array_equal(src, ref_src)
+        assert not np.array_equal(out, Fp)
+    # radius 0: significant vertices lead only themselves, forces unchanged
+    out0, src0 = propagate_forces(Fp, sig, V, F, 0.0, plan=propagation_plan(sig, V, F, 0.0),
+                                  return_sources=True)
+    np.testing.assert_array_equal(out0, Fp)
+    np.testing.assert_array_equal(np.flatnonzero(src0 >= 0), np.flatnonzero(sig))
+    # a plan made for a larger mesh is refused
+    with pytest.raises(ClassifyError, match="plan reaches"):
+        propagate_forces(Fp[:10], sig[:10], V[:10], F[:1], radius, plan=plan)
+    with pytest.raises(ClassifyError, match="entries"):
+        propagation_plan(sig[:5], V, F, radius)
 
 
 def test_propagate_forces_is_fast_at_35k():
