@@ -118,12 +118,14 @@ def map_threads(fn, items) -> list:
     Core's per-camera work (rasterising a depth map, sampling the patches of one view) is
     numpy and OpenCV code that releases the GIL for most of its time, so cameras run in
     parallel on the machine's cores. With one worker (``EMC_THREADS=1``) it is a plain loop.
-    Exceptions propagate as from the loop (the first one, in item order).
+    Exceptions propagate as from the loop (the first one, in item order). Called from one of
+    the pool's own threads (nested), it is a plain loop too: the outer call's items already
+    keep the workers busy, and a worker waiting for its own pool could wait for ever.
     """
     global _POOL, _POOL_SIZE
     items = list(items)
     n = worker_count()
-    if n <= 1 or len(items) <= 1:
+    if n <= 1 or len(items) <= 1 or threading.current_thread().name.startswith("emc-core"):
         return [fn(x) for x in items]
     if _POOL is None or _POOL_SIZE != n:
         from concurrent.futures import ThreadPoolExecutor

@@ -62,6 +62,40 @@ def test_map_threads_raises_the_first_error_in_item_order(monkeypatch):
         threads.map_threads(f, range(6))
 
 
+def test_map_threads_nested_in_its_own_pool_runs_inline(monkeypatch):
+    """A call from one of the pool's workers runs its items on that worker: queued on the pool
+    instead, a worker would wait for work queued behind its own (for ever, once every worker
+    does). Here the other worker is free, so a queued inner item would run there instead."""
+    monkeypatch.setenv("EMC_THREADS", "2")
+
+    def outer(i):
+        if i == 1:
+            return None
+        me = threading.get_ident()
+        return threads.map_threads(lambda j: (j, threading.get_ident() == me), range(4))
+
+    assert threads.map_threads(outer, range(2)) == [[(j, True) for j in range(4)], None]
+
+
+def test_nearest_flow_line_does_not_depend_on_the_thread_count(monkeypatch):
+    from elastic_mesh_capture.core.forces.drift import FlowLines
+
+    rng = np.random.default_rng(3)
+    s = rng.uniform(-1, 1, (6000, 3))
+    lines = FlowLines(s, s + rng.normal(scale=0.05, size=s.shape))
+    q = s + rng.normal(scale=0.05, size=s.shape)
+    out = []
+    for n in ("1", "2", "5"):
+        monkeypatch.setenv("EMC_THREADS", n)
+        out.append(lines.nearest(q))
+    assert np.array_equal(out[0], out[1]) and np.array_equal(out[0], out[2])
+    # the nearest line by brute force, for a few points
+    from elastic_mesh_capture.core.forces.drift import nearest_points_on_segments
+    for i in range(0, 6000, 997):
+        p, _ = nearest_points_on_segments(np.repeat(q[i:i + 1], len(s), 0), lines.starts, lines.ends)
+        assert out[0][i] == np.argmin(np.sum((p - q[i]) ** 2, 1))
+
+
 def test_bad_thread_count_is_named(monkeypatch):
     monkeypatch.setenv("EMC_THREADS", "two")
     with pytest.raises(ValueError, match="EMC_THREADS.*'two'"):
@@ -87,6 +121,26 @@ def test_photometric_force_does_not_depend_on_the_thread_count(monkeypatch, grad
                                      gradient=gradient))
     assert np.abs(out[0][0]).max() > 0
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+
+
+def test_silhouette_force_does_not_depend_on_the_thread_count(monkeypatch):
+    from _sphere_scene import sphere_frame
+    from elastic_mesh_capture.core.forces.silhouette import silhouette_force
+    from elastic_mesh_capture.core.mesh import icosphere, vertex_normals
+    from elastic_mesh_capture.core.visibility import contour_generators, visible_vertices
+
+    V, F = icosphere(3)
+    V = 0.95 * V
+    N = vertex_normals(V, F)
+    out = []
+    for n in ("1", "3"):
+        monkeypatch.setenv("EMC_THREADS", n)
+        frame = sphere_frame(6, width=120, height=90)     # fresh views: nothing cached yet
+        vis = visible_vertices(V, F, frame.cameras)
+        cg = np.stack([contour_generators(V, F, c) for c in frame.cameras], 1)
+        out.append(silhouette_force(V, N, frame.views, cg, vis))
+    assert np.abs(out[0]).max() > 0
+    assert np.array_equal(out[0], out[1])
 
 
 def test_nested_blas_threads_keep_the_limit_until_the_outermost_ends():
