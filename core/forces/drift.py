@@ -39,13 +39,16 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..threads import worker_count
+from ..threads import map_threads, worker_count
 from . import ForceInputError
 
 __all__ = ["FlowLines", "nearest_points_on_segments", "line_potential", "nearest_lines", "drift_force",
            "drift_energy"]
 
 _FORMS = ("end", "paper")
+
+#: fewest points per block of FlowLines.nearest's parallel search (smaller queries run whole)
+_MIN_BLOCK = 2000
 
 
 def nearest_points_on_segments(q, s, e):
@@ -121,10 +124,22 @@ class FlowLines:
 
     def nearest(self, q, k: int = 8) -> np.ndarray:
         """Index (n,) of the line nearest to each point of ``q`` (exact segment distance among
-        the lines of the ``k`` nearest samples)."""
+        the lines of the ``k`` nearest samples).
+
+        The points are split into one block per worker thread (:func:`core.threads.map_threads`),
+        each searched whole: the tree query and the segment distances, which are numpy work on
+        the block's rows only. Each point's answer does not depend on the split."""
         q = np.asarray(q, np.float64)
         kk = int(min(k, self.tree.n))
-        _, idx = self.tree.query(q, k=kk, workers=worker_count())
+        n_blocks = min(worker_count(), max(1, len(q) // _MIN_BLOCK))
+        if n_blocks <= 1:
+            return self._nearest_block(q, kk)
+        b = np.linspace(0, len(q), n_blocks + 1).astype(np.int64)
+        return np.concatenate(map_threads(lambda i: self._nearest_block(q[b[i]:b[i + 1]], kk),
+                                          range(n_blocks)))
+
+    def _nearest_block(self, q, kk: int) -> np.ndarray:
+        _, idx = self.tree.query(q, k=kk, workers=1)
         cand = self.sample_line[np.asarray(idx).reshape(len(q), kk)]
         qq = np.repeat(q, kk, axis=0)
         c = cand.ravel()
