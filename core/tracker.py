@@ -566,6 +566,7 @@ def track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0
 def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0: Springs,
                  cancel=None, hull=None) -> FrameResult:
     t0 = time.perf_counter()
+    c0 = time.process_time()
     F = state.F
     w = settings.weights
     if w.epsilon and np.array_equal(state.V, state.V_prev):
@@ -681,6 +682,9 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     stages["diagnostics"] = time.perf_counter() - ts
     diag["stage_seconds"] = stages
     diag["seconds"] = time.perf_counter() - t0
+    # CPU time of the whole process over the frame (every thread, the read-ahead of the next
+    # frame included): cpu_seconds / seconds is how many cores the frame kept busy
+    diag["cpu_seconds"] = time.process_time() - c0
     return FrameResult(int(frame.number), res.V, diag, flow_hull=hull)
 
 

@@ -1,5 +1,6 @@
 """The tracking loop (core/tracker.py) on a tiny synthetic capture: a textured sphere that
 drifts. Checks what the loop promises: constant topology, output files, resume, divergence."""
+import os
 import threading
 
 import numpy as np
@@ -45,8 +46,11 @@ def test_track_follows_the_sphere_with_constant_topology(capture):
     shift = (results[2].V - results[0].V).mean(axis=0)
     np.testing.assert_allclose(shift, sphere_center(2) - sphere_center(0), atol=0.03)
     for key in ("iterations", "force_means", "rigid_clusters", "textured_vertices",
-                "repulsion_pairs", "stage_seconds", "seconds"):
+                "repulsion_pairs", "stage_seconds", "seconds", "cpu_seconds"):
         assert key in results[1].diagnostics
+    # the process's CPU time over a frame: positive, and at most every core busy the whole time
+    d = results[1].diagnostics
+    assert 0 < d["cpu_seconds"] <= (os.cpu_count() or 1) * d["seconds"] * 1.05 + 0.05
     # the motion flow registered the vertices on the hull of t (the support is on); with six
     # views the sphere's hull is a polyhedron around it, so much of the sphere is inside it
     for r in results[1:]:

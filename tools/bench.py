@@ -917,6 +917,8 @@ def speed_worker(folder, vertices: int, frames: int) -> dict:
                                      for k in keys},
             "read_ahead_seconds_median": (float(np.median(ra)) if (ra := [
                 d["read_ahead_seconds"] for d in diags if "read_ahead_seconds" in d]) else None),
+            "cpu_seconds_per_frame_median": (float(np.median(cs)) if (cs := [
+                d["cpu_seconds"] for d in diags if "cpu_seconds" in d]) else None),
             "peak_memory_mb": peak_memory_mb()}
 
 
@@ -1268,6 +1270,13 @@ def build_report(results: dict, plots: str = "docs/benchmarks") -> str:
             L += [""]
             if r.get("read_ahead_seconds_median") is not None:
                 L += [SPEED_OVERLAP_NOTE.format(r["read_ahead_seconds_median"]), ""]
+            if r.get("cpu_seconds_per_frame_median") is not None:
+                cpu = r["cpu_seconds_per_frame_median"]
+                L += [f"CPU time of the process per tracked frame (every thread, the read-ahead "
+                      f"included; median): {cpu:.1f} s, so {cpu / r['seconds_per_frame_median']:.2f} "
+                      f"of the machine's {(sp.get('run') or {}).get('cores', '?')} cores were busy on "
+                      "average: the rest of the time, fewer threads than cores had work (the serial "
+                      "parts of the loop).", ""]
     return "\n".join(L) + "\n"
 
 
