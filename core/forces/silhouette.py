@@ -106,14 +106,12 @@ def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
                               f"({len(V)}, {len(views)}) (vertices x views)")
     act = contour if visible is None else contour & np.asarray(visible, bool)
     F = np.zeros_like(V)
-
-    def one_view(c):
+    # the views' contour distance transforms (cached on first use) built on the thread pool
+    map_threads(lambda v: v.contour_lookup, [views[c] for c in np.flatnonzero(act.any(0))])
+    for c, view in enumerate(views):
         idx = np.flatnonzero(act[:, c])
-        # (the view's contour distance transform is built here on first use, cached on it)
-        return idx, silhouette_offsets(V, views[c], idx, tolerance)[1]
-
-    # the views on the thread pool, summed here in view order: the result does not depend on
-    # the threads
-    for idx, d in map_threads(one_view, np.flatnonzero(act.any(0))):
+        if len(idx) == 0:
+            continue
+        _, d = silhouette_offsets(V, view, idx, tolerance)
         F[idx] += np.einsum("ij,ij->i", N[idx], d)[:, None] * N[idx]
     return F
