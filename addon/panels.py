@@ -161,6 +161,10 @@ class EMC_PT_initial_mesh(_Stage, bpy.types.Panel):
             col.prop(i, "volume")
         col.prop(i, "iterations")
         col.prop(i, "normal_search")
+        sub = col.column(align=True)
+        sub.active = i.normal_search > 0
+        sub.prop(i, "normal_search_steps")
+        col.prop(i, "photometric_every")
         col.prop(i, "texture_size")
         reason = stages.initial_mesh_reason(context)
         op = _button(layout, reason, "emc.build_initial_mesh", 'MESH_ICOSPHERE',

@@ -125,6 +125,18 @@ class EMC_PG_initial(bpy.types.PropertyGroup):
                     "visual hull leaves an edge or more away, such as hanging sleeves); 0: the "
                     "photometric gradient alone",
         default=3.0, min=0.0, soft_max=6.0, precision=1)
+    normal_search_steps: IntProperty(
+        name="Search Steps",
+        description="Positions tried on each side of the vertex by that search; fewer is "
+                    "faster (the search is most of the first frame's time at high resolution) "
+                    "and coarser",
+        default=12, min=1, soft_max=24)
+    photometric_every: IntProperty(
+        name="Photometric Every",
+        description="Evaluate the photometric force (the search included) at every this many "
+                    "iterations of the first frame's deformation and reuse it in between; 1 "
+                    "evaluates it at every iteration (slower, a little more accurate)",
+        default=1, min=1, soft_max=4)
     texture_size: IntProperty(
         name="Texture Size",
         description="Side in texels of the texture baked from the cameras (0: no texture)",
@@ -394,7 +406,8 @@ def tracker_settings(settings, root=None):
         initial_integrator=dataclasses.replace(defaults.initial_integrator,
                                                max_iterations=int(i.iterations)),
         vertices=int(i.vertices), hull_resolution=int(i.hull_resolution),
-        initial_search=_f(i.normal_search),
+        initial_search=_f(i.normal_search), initial_search_steps=int(i.normal_search_steps),
+        initial_photometric_every=int(i.photometric_every),
         hull_tolerance=int(i.hull_tolerance), flow_hull_resolution=int(t.flow_hull_resolution),
         flow_support=_f(t.flow_support), flow_support_next=_f(t.flow_support_next),
         visibility_erode=int(t.visibility_erode), drift_normal=bool(t.drift_normal),

@@ -378,6 +378,7 @@ class ForceModel:
             last = self._pe_last
             if last is not None and last[0] is state and self._pe_age < self.photometric_every:
                 out["photometric"], extra["E_e"] = last[1], last[2]
+                extra["E_e_reused"] = True      # E_e of an earlier iterate (the energy rule skips it)
                 self._pe_age += 1
             else:
                 out["photometric"], extra["E_e"] = _pe.photometric_force(
@@ -681,7 +682,7 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
         bad = [k for k, f in raw.items() if not np.all(np.isfinite(f))]
         if bad:
             raise DivergenceError(it, "non-finite values in the raw force(s) " + ", ".join(bad), V)
-        if "E_e" in extra:
+        if "E_e" in extra and not extra.get("E_e_reused"):
             Ee = np.asarray(extra["E_e"], np.float64)
             Ee = Ee[np.isfinite(Ee)]
             Em = float(Ee.mean()) if len(Ee) else np.nan

@@ -52,7 +52,7 @@ def fit_template(V, F, frame: Frame, weights: ForceWeights | None = None,
                  iterations: int = 150, settings: IntegratorSettings | None = None,
                  scale_free_springs: bool = True, k_structural: float = 1.0, k_flex: float = 0.5,
                  photometric: dict | None = None, visibility: dict | None = None,
-                 callback=None):
+                 callback=None, photometric_every: int = 1):
     """Fit a given closed mesh to frame ``frame`` by the intra-frame deformation.
 
     Parameters
@@ -77,6 +77,10 @@ def fit_template(V, F, frame: Frame, weights: ForceWeights | None = None,
         Passed to :class:`core.deform.ForceModel`.
     callback : callable, optional
         See :func:`core.deform.deform`.
+    photometric_every : int
+        F_e evaluated afresh at every that many iterations (:class:`core.deform.ForceModel`);
+        1, the default, at every iteration. The energy rule then judges the fresh
+        evaluations only.
 
     Returns
     -------
@@ -94,7 +98,8 @@ def fit_template(V, F, frame: Frame, weights: ForceWeights | None = None,
     w = ForceWeights.intra_frame(w.alpha, w.beta, w.gamma)
     springs = springs_for_mesh(V, F, k_structural, k_flex)
     model = ForceModel(F, V, frame, w, springs=springs, photometric=photometric,
-                       visibility=visibility, scale_free_springs=scale_free_springs)
+                       visibility=visibility, scale_free_springs=scale_free_springs,
+                       photometric_every=photometric_every)
     s = settings or IntegratorSettings()
     s = IntegratorSettings(**{**s.__dict__, "max_iterations": int(iterations)})
     res: DeformResult = deform(V, model, s, callback=callback)

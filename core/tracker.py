@@ -134,8 +134,29 @@ class TrackerSettings:
     # alone, without the gradient after it, left the sample at 0.177 (it follows noise where
     # E_e is flat); +- 2 edges reached kimono's sleeves less well (0.61 with the search alone
     # against 0.38 with +- 3). BENCHMARKS.md's issue-3 section times frame 0.
+    # The search is what makes frame 0 slow at 1024x768: on dome-lkB (20 cameras, 19,654
+    # vertices) the search pass took 50.9 s of 62.0 (hull 4.7 s, gradient pass 4.1 s; ad hoc,
+    # one run; BENCHMARKS.md's issue-3 section times the whole, and `./emc bench --captures
+    # none --skip-speed --set NAME=VALUE --out-dir DIR --report FILE` times it with a setting).
+    # Measured ad hoc and not adopted yet (a default change of frame 0 moves every tracked
+    # result, and wants a whole `./emc bench`): initial_search_steps=6 (13 offsets, 0.5 edge lengths apart, instead
+    # of 25) took dome-lkB's frame 0 to 27.5 s (search pass 18.0 s, final mean E_e 1.476 against
+    # 1.501); frame-0 error (mean distance to the ground truth, % of the height) kimono-full
+    # 0.183 against 0.178 (sleeves 0.37 / 0.35), crossing-full 0.098 / 0.096, the sample 0.110 /
+    # 0.112; tracked from those frame-0 meshes, worst-frame drift kimono-full 0.95 % and
+    # crossing-full 0.84 % (0.96 and 0.89 from the defaults' frame-0 meshes, within the
+    # sensitivity section's spread). Not enough for issue 3's 10 s either way.
     initial_search: float = 3.0
     initial_search_steps: int = 12
+    # F_e (the search included) evaluated afresh at every initial_photometric_every-th
+    # iteration of frame 0's passes, reused between (as photometric_every does for tracking);
+    # the energy rule judges the fresh evaluations only. 1: every iteration (the default).
+    # Ad hoc (as above): 2 took dome-lkB's frame 0 from 62.0 to 45.8 s (the search pass ran
+    # 29 iterations instead of 24, the energy rule seeing half as many evaluations); frame-0
+    # error kimono-full 0.183, crossing-full 0.103, the sample 0.118 (against 0.178, 0.096,
+    # 0.112). 5 (one evaluation per visibility refresh) never met the energy rule within the
+    # 60 iterations and left the sample at 0.184 and kimono-full at 0.215.
+    initial_photometric_every: int = 1
     vertices: int = 5000                 # frame-0 mesh vertex count (visual hull remeshed)
     hull_resolution: int = 96            # voxels along the hull's longest side
     hull_tolerance: int = 0              # cameras that may reject a hull voxel (bad masks)
@@ -318,6 +339,9 @@ class TrackerSettings:
             raise ValueError(f"anchor_weight={self.anchor_weight!r}: expected a weight >= 0")
         if int(self.inertia_rings) < 1:
             raise ValueError(f"inertia_rings={self.inertia_rings!r}: expected 1 or more rings")
+        if int(self.initial_photometric_every) < 1:
+            raise ValueError(f"initial_photometric_every={self.initial_photometric_every!r}: "
+                             "expected 1 or more iterations")
         if int(self.photometric_every) < 1:
             raise ValueError(f"photometric_every={self.photometric_every!r}: expected 1 or more "
                              "iterations")
@@ -482,7 +506,8 @@ def _intra_frame(first, V, F, frame: Frame, settings: TrackerSettings):
     kw = dict(weights=ForceWeights.intra_frame(w.alpha, w.beta, w.gamma),
               iterations=settings.initial_integrator.max_iterations,
               settings=settings.initial_integrator,
-              visibility={"scale": settings.visibility_scale})
+              visibility={"scale": settings.visibility_scale},
+              photometric_every=int(settings.initial_photometric_every))
     diag_search = None
     if settings.initial_search > 0 and w.alpha:
         V, F, diag_search = first(V, F, frame, photometric={

@@ -129,7 +129,8 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     e.tracking.flow_support, e.tracking.drift_normal = 0.0, False
     e.tracking.warm_start, e.tracking.anchor_weight = True, 1.5
     e.tracking.inertia_rotation, e.tracking.photometric_every = False, 1
-    e.initial.normal_search = 0.0
+    e.initial.normal_search, e.initial.normal_search_steps = 0.0, 6
+    e.initial.photometric_every = 2
     e.tracking.flow_support_next, e.tracking.visibility_erode = 0.5, 0
     e.silhouette.method, e.silhouette.key = 'CHROMA', 'BLUE'
     s = tracker_settings(e)
@@ -137,6 +138,7 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     assert (s.classify_motion, s.stiffen) == (False, 3.5)
     assert (s.flow_support, s.drift_normal, s.warm_start) == (0.0, False, "flow")
     assert s.anchor_weight == 1.5 and s.initial_search == 0.0
+    assert (s.initial_search_steps, s.initial_photometric_every) == (6, 2)
     assert s.inertia_rotation is False and TrackerSettings().inertia_rotation is True
     assert s.photometric_every == 1 and TrackerSettings().photometric_every == 2
     assert (s.flow_support_next, s.visibility_erode) == (0.5, 0)

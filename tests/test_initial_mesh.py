@@ -70,6 +70,25 @@ def test_energy_rule_stops_and_returns_the_best_iterate(scene):
     assert after[0] < 0.25 * _two_sided(V0, F)[0]
 
 
+def test_energy_rule_with_f_e_reused_judges_fresh_evaluations_only(scene):
+    """With F_e evaluated at every second iteration, the reused E_e (of an earlier iterate)
+    is neither recorded nor judged: the returned iterate is one E_e was measured at."""
+    V0, F = icosphere(3, 1.0)
+    rng = np.random.default_rng(0)
+    V0 = V0 * (1.06 + 0.01 * rng.standard_normal((len(V0), 1)))
+    seen = [V0.copy()]
+    s = IntegratorSettings(energy_patience=3, energy_tol=0.002, tol=0.0)
+    V, _, diag = initial_mesh(V0, F, scene, iterations=200, settings=s, photometric_every=2,
+                              callback=lambda i, X, d: seen.append(X.copy()) and False)
+    E, b = np.array(diag["energy"]), diag["best_iteration"]
+    assert diag["stopped_by"] == "energy" and diag["iterations"] < 200
+    # about one evaluation per two iterations (every refresh evaluates afresh too)
+    assert diag["iterations"] // 2 <= len(E) < diag["iterations"]
+    assert np.all(E[-3:] >= E[:-3].min() * (1 - 0.002))        # 3 fresh ones without a new low
+    np.testing.assert_array_equal(V, seen[b])
+    assert _two_sided(V, F)[0] < 0.25 * _two_sided(V0, F)[0]
+
+
 def test_fit_template_from_a_shrunken_mesh(scene):
     V0, F = icosphere(3, 0.95)
     V, _, diag = fit_template(V0, F, scene, iterations=120)
