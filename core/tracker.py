@@ -139,9 +139,9 @@ class TrackerSettings:
     # one run; BENCHMARKS.md's issue-3 section times the whole, and `./emc bench --captures
     # none --skip-speed --set NAME=VALUE --out-dir DIR --report FILE` times it with a setting).
     # Measured ad hoc and not adopted yet (a default change of frame 0 moves every tracked
-    # result, and wants a whole `./emc bench`): initial_search_steps=6 (13 offsets, 0.5 edge lengths apart, instead
-    # of 25) took dome-lkB's frame 0 to 27.5 s (search pass 18.0 s, final mean E_e 1.476 against
-    # 1.501); frame-0 error (mean distance to the ground truth, % of the height) kimono-full
+    # result, and wants a whole `./emc bench`): initial_search_steps=6 (13 offsets, 0.5 edge
+    # lengths apart, instead of 25) took dome-lkB's frame 0 to 27.5 s (search pass 18.0 s,
+    # final mean E_e 1.476 against 1.501); frame-0 error (mean distance to the ground truth, % of the height) kimono-full
     # 0.183 against 0.178 (sleeves 0.37 / 0.35), crossing-full 0.098 / 0.096, the sample 0.110 /
     # 0.112; tracked from those frame-0 meshes, worst-frame drift kimono-full 0.95 % and
     # crossing-full 0.84 % (0.96 and 0.89 from the defaults' frame-0 meshes, within the

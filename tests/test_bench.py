@@ -173,6 +173,13 @@ def test_speed_report_judges_each_vertex_count_against_its_target():
     assert "**2.7 s per tracked frame** (median; frames 2.5, 2.9) -> **PASS** (target <= 3 s)" in md
     assert "**11.5 s per tracked frame** (median; frames 12.0, 11.0) -> **FAIL** (target <= 10 s)" in md
     assert "peak memory 900 MiB -> **PASS**" in md and "peak memory 5000 MiB -> **FAIL**" in md
+    assert "CPU time" not in md                       # runs from before cpu_seconds existed
+    # the process's CPU time per frame, and how many cores that kept busy
+    r["speed"]["run"] = {"cores": 2}
+    r["speed"]["runs"][0]["cpu_seconds_per_frame_median"] = 4.05
+    md = bench.build_report(r)
+    assert "(every thread, the read-ahead included; median): 4.0 s, so 1.50 of the machine's 2 " \
+           "cores were busy" in md
 
 
 def test_sensitivity_tracks_from_jittered_starts_and_reports_the_spread(monkeypatch):

@@ -1275,8 +1275,8 @@ def build_report(results: dict, plots: str = "docs/benchmarks") -> str:
                 L += [f"CPU time of the process per tracked frame (every thread, the read-ahead "
                       f"included; median): {cpu:.1f} s, so {cpu / r['seconds_per_frame_median']:.2f} "
                       f"of the machine's {(sp.get('run') or {}).get('cores', '?')} cores were busy on "
-                      "average: the rest of the time, fewer threads than cores had work (the serial "
-                      "parts of the loop).", ""]
+                      "average (fewer where parts of the loop run on one thread, or where the "
+                      "shared machine gives the process less than its cores).", ""]
     return "\n".join(L) + "\n"
 
 
