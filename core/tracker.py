@@ -138,14 +138,15 @@ class TrackerSettings:
     # vertices) the search pass took 50.9 s of 62.0 (hull 4.7 s, gradient pass 4.1 s; ad hoc,
     # one run; BENCHMARKS.md's issue-3 section times the whole, and `./emc bench --captures
     # none --skip-speed --set NAME=VALUE --out-dir DIR --report FILE` times it with a setting).
-    # Measured ad hoc and not adopted yet (a default change of frame 0 moves every tracked
-    # result, and wants a whole `./emc bench`): initial_search_steps=6 (13 offsets, 0.5 edge
-    # lengths apart, instead of 25) took dome-lkB's frame 0 to 27.5 s (search pass 18.0 s,
-    # final mean E_e 1.476 against 1.501); frame-0 error (mean distance to the ground truth, % of the height) kimono-full
-    # 0.183 against 0.178 (sleeves 0.37 / 0.35), crossing-full 0.098 / 0.096, the sample 0.110 /
-    # 0.112; tracked from those frame-0 meshes, worst-frame drift kimono-full 0.95 % and
-    # crossing-full 0.84 % (0.96 and 0.89 from the defaults' frame-0 meshes, within the
-    # sensitivity section's spread). Not enough for issue 3's 10 s either way.
+    # Measured ad hoc and not adopted: initial_search_steps=6 (13 offsets, 0.5 edge lengths
+    # apart, instead of 25) took dome-lkB's frame 0 to 27.5 s (search pass 18.0 s, final mean
+    # E_e 1.476 against 1.501); frame-0 error (mean distance to the ground truth, % of the
+    # height) kimono-full 0.183 against 0.178 (sleeves 0.37 / 0.35), crossing-full 0.098 /
+    # 0.096, the sample 0.110 / 0.112. Tracked from that frame-0 mesh (worst-frame drift %, unjittered, the sensitivity
+    # section's seeds 1, 2, 3, from the ground truth): kimono-full 0.95, 1.01, 1.00, 1.02, 1.41
+    # and crossing-full 0.84, 0.96, 1.00, 0.89, 1.18, against 0.96, 0.95, 0.99, 1.00, 0.88 and
+    # 0.89, 0.93, 0.77, 0.71, 0.92 from the defaults' (BENCHMARKS.md, sensitivity section): it
+    # tracks worse, so it is not the default. Not enough for issue 3's 10 s either way.
     initial_search: float = 3.0
     initial_search_steps: int = 12
     # F_e (the search included) evaluated afresh at every initial_photometric_every-th
