@@ -184,6 +184,12 @@ class TrackerSettings:
     # Eroding around every vertex the camera does not see (the rim of the silhouette too)
     # gave crossing-full 0.85, 0.97, 0.85, 1.03, 1.16 and kimono-full 0.98, 1.02, 0.95, 0.97,
     # 0.94. BENCHMARKS.md, "Whole-capture variants", row "the paper's C_v: no erosion".
+    # Frame 0's deformation eroded the same way (ad hoc, not adopted): frame-0 error (mean
+    # distance to the ground truth, % of the height) kimono-full 0.170 against 0.178,
+    # crossing-full 0.094 / 0.096, the sample 0.109 / 0.112; tracked from those meshes (the
+    # five starts as above) kimono-full 0.97, 0.91, 0.94, 0.93, 0.86 but crossing-full 0.86,
+    # 1.08, 1.14, 0.84, 0.93, against the sensitivity section's 0.96, 0.95, 0.99, 1.00, 0.88
+    # and 0.89, 0.93, 0.77, 0.71, 0.92.
     visibility_erode: int = 1
     drift_form: str = "end"              # see core.forces.drift
     inertia_form: str = "end"            # see core.forces.inertia
