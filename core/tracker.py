@@ -580,8 +580,7 @@ class _TextureLeader:
                           if self.significant.any() else None)
         if self._plan is None:
             return Ft
-        return _cls.propagate_forces(Ft, self.significant, V, self.F, self.radius,
-                                     unit=self.unit, graph=self.graph, plan=self._plan)
+        return _cls.propagate_forces(Ft, self.significant, V, self.F, self.radius, plan=self._plan)
 
 
 def track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs0: Springs,
