@@ -398,11 +398,16 @@ def test_track_execute_writes_keys_and_retrack_replaces_only_its_frames(tracked_
     obj = _result(scene)
     assert sk.tracked_frames(obj) == [0, 1, 2]
     diags = sk.load_diagnostics(obj)
+    c0 = sk.read_frame(obj, 0).mean(axis=0)
     for f in (1, 2):
         assert min(diags[f]["silhouette_iou"].values()) > 0.85 and diags[f]["iterations"] >= 1
-        # the mesh follows the drifting sphere
-        c = sk.read_frame(obj, f).mean(axis=0)
-        assert np.linalg.norm(c - sphere_center(f)) < 0.3 * np.linalg.norm(sphere_center(f) - sphere_center(0)) + 0.01
+        # the mesh follows the drifting sphere: its centre moves as the sphere's does. Measured
+        # from the frame-0 mesh's own centre, which the 6-camera hull of 96x72 images places
+        # up to half a pixel (0.035 units here) off the sphere's, by an amount that differs
+        # between CPUs (0.017 on an AMD EPYC, enough to fail an absolute test of 0.02)
+        moved = sk.read_frame(obj, f).mean(axis=0) - c0
+        truth = sphere_center(f) - sphere_center(0)
+        assert np.linalg.norm(moved - truth) < 0.3 * np.linalg.norm(truth) + 0.01
     key1 = sk.read_frame(obj, 1)
     n_keys = len(obj.data.shape_keys.key_blocks)
     t = scene.emc.tracking
