@@ -409,6 +409,35 @@ def test_normal_search_finds_the_surface_an_edge_away(scene, sphere3):
         photometric_force(V0, N, scene.views, vis, e, gradient="search", search_steps=0)
 
 
+@pytest.mark.parametrize("with_reference", [False, True])
+def test_normal_search_prefilter_changes_nothing(scene, sphere3, monkeypatch, with_reference):
+    """The search samples its offsets only for the (vertex, camera) pairs that pass at the
+    middle and the outermost offsets (``_search_cameras``); the result is bit for bit that of
+    sampling every offset of every counted pair, while fewer pairs are summed."""
+    from elastic_mesh_capture.core.forces import photometric as pe
+
+    V0, F = sphere3
+    e = float(np.linalg.norm(V0[edges(F)[:, 1]] - V0[edges(F)[:, 0]], axis=1).mean())
+    N = vertex_normals(V0, F)
+    vis = visible_vertices(V0, F, scene.cameras)
+    ref = pe.reference_textures(V0, N, scene.views, vis, e) if with_reference else None
+    V = 0.95 * V0
+    summed = []
+    accumulate = pe._accumulate
+
+    def spy(V_, normals, views, visible, *a, **k):
+        summed.append(int(np.asarray(visible).sum()))
+        return accumulate(V_, normals, views, visible, *a, **k)
+
+    monkeypatch.setattr(pe, "_accumulate", spy)
+    fast = photometric_force(V, N, scene.views, vis, e, reference=ref, gradient="search")
+    monkeypatch.setattr(pe, "_search_cameras", lambda V, n, views, visible, *a, **k: visible)
+    full = photometric_force(V, N, scene.views, vis, e, reference=ref, gradient="search")
+    assert np.array_equal(fast[0], full[0]) and np.array_equal(fast[1], full[1])
+    assert np.linalg.norm(fast[0], axis=1).max() > 0.25 * e         # the search does act
+    assert summed[0] < 0.9 * summed[1]                               # and fewer pairs are summed
+
+
 def test_photometric_rejects_bad_visibility(scene, sphere3):
     V, F = sphere3
     with pytest.raises(ValueError, match="visibility has shape"):

@@ -69,7 +69,10 @@ Choices (the paper leaves them open):
   whose reach is about the patch's half width, it finds a surface an edge or more away; its
   minimum is only as precise as the step and it follows noise where E_e is flat, so the
   tracker uses it only to start the frame-0 deformation, which the gradient then finishes
-  (:class:`core.tracker.TrackerSettings` ``initial_search``).
+  (:class:`core.tracker.TrackerSettings` ``initial_search``). Since a camera must pass at
+  every offset, the middle offset and then the outermost two are sampled first and the
+  rest only for the pairs that passed them (:func:`_search_cameras`): the same result
+  for far less work where textures are scarce.
 * **Cost** (finite differences): E_e is accumulated camera by camera from running sums (``N``, ``sum p``,
   ``sum |p|^2``; ``E = mean |p|^2 - |mean p|^2``), so memory is O(n) and one call costs three
   patch samplings per visible (vertex, camera) pair.
@@ -535,6 +538,38 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     return E, grad
 
 
+def _search_cameras(V, normals, views, visible, spacing, size, groups, normalize, min_cos,
+                    ref_count=None):
+    """C_v (n, n_views) bool reduced to what the search along the normal can use.
+
+    The search needs a (vertex, camera) pair to pass at every offset (inside the image, with
+    contrast; :func:`_normal_search`), and a vertex to keep two textures or more
+    (``ref_count``, the reference's, included). ``groups`` are tuples of offsets tried in
+    turn: after each, the pairs that failed at one of its offsets and the vertices left with
+    fewer than two textures are dropped, so the next group (and finally all the offsets) is
+    sampled only for what may pass. The result is the same as sampling every offset of every
+    pair, for a fraction of the work where textures are scarce: on dome-lkB's raw visual hull
+    (a red skirt of little texture, 20 cameras, 20k vertices) the middle offset keeps 24,633
+    of the 160,244 pairs and the two outermost 7,747, of which 4,601 pass at all 25 offsets,
+    and one search took 0.17 times as long as sampling every offset of every pair (measured
+    ad hoc, both in one process, same result bit for bit; BENCHMARKS.md's issue-3 section
+    times the whole frame 0)."""
+    kept = np.array(visible, bool)
+    for offsets in groups:
+        def one_view(c, offsets=offsets):
+            idx = np.flatnonzero(kept[:, c])
+            if len(idx) == 0:
+                return idx
+            _, ok = sample_patches(V, normals, views[c], idx, spacing, size, offsets, normalize)
+            return idx[~ok]
+
+        for c, idx in enumerate(map_threads(one_view, range(len(views)))):
+            kept[idx, c] = False
+        n_tex = kept.sum(axis=1) + (0.0 if ref_count is None else ref_count)
+        kept[n_tex < 2] = False
+    return kept
+
+
 def _normal_search(V, normals, views, visible, edge_length, reference, size, spacing,
                    normalize, min_cos, search_range, search_steps):
     """The search along the normal (``gradient="search"``, see the module docstring): the
@@ -544,16 +579,40 @@ def _normal_search(V, normals, views, visible, edge_length, reference, size, spa
     if k < 1 or not search_range > 0:
         raise ForceInputError(f"normal search needs search_steps >= 1 and search_range > 0, "
                               f"got {search_steps} and {search_range}")
+    V = np.asarray(V, np.float64)
     normals = np.asarray(normals, np.float64)
+    vis_in = np.asarray(visible, bool)
+    if vis_in.shape != (len(V), len(views)):
+        raise ForceInputError(f"visibility has shape {vis_in.shape}, expected "
+                              f"({len(V)}, {len(views)}) (vertices x views)")
     offs = np.linspace(-1.0, 1.0, 2 * k + 1) * float(search_range) * edge_length
     # every offset with the same cameras, so that the energies compare: a camera counts for
     # the vertex only where its patch is inside the image and has contrast at every offset
     # (one that reaches the background at some offset is left out at all of them)
-    stats = _accumulate(V, normals, views, visible, spacing * edge_length, size, offs,
-                        normalize, min_cos)
-    E = np.stack([st.energy(reference) for st in stats], axis=1)          # (n, 2k + 1)
-    n_tex = stats[0].count + (reference.count if reference is not None else 0.0)
-    E[n_tex < 2] = np.inf
+    ref_count = reference.count if reference is not None else None
+    visible = np.zeros(np.shape(visible), bool)
+    for c in range(len(views)):
+        visible[_counted(V, normals, views[c], vis_in[:, c], min_cos), c] = True
+    # the middle offset first, then the outermost two, where most pairs that fail do
+    visible = _search_cameras(V, normals, views, visible, spacing * edge_length, size,
+                              [(offs[k],), (offs[0], offs[-1])], normalize, min_cos, ref_count)
+    # the 2k + 1 offsets are sampled and summed only at the vertices that can have a search
+    # or an E_e (with a reference, a vertex whose every camera failed still has the
+    # reference's textures: its E_e is theirs, the same at every offset)
+    has = visible.any(axis=1)
+    if ref_count is not None:
+        has |= ref_count >= 2
+    sub = np.flatnonzero(has)
+    ref = reference
+    if reference is not None:
+        ref = TextureStats(reference.count[sub], reference.sum[sub], reference.sumsq[sub])
+    stats = _accumulate(V[sub], normals[sub], views, visible[sub], spacing * edge_length, size,
+                        offs, normalize, min_cos)
+    E = np.full((len(V), len(offs)), np.inf)
+    if len(sub):
+        E[sub] = np.stack([st.energy(ref) for st in stats], axis=1)       # (n, 2k + 1)
+        n_tex = stats[0].count + (ref.count if ref is not None else 0.0)
+        E[sub[n_tex < 2]] = np.inf
     rows = np.arange(len(E))
     best = np.argmin(E, axis=1)
     E0, Emin = E[:, k], E[rows, best]
