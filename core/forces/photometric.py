@@ -538,9 +538,9 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     return E, grad
 
 
-def _search_cameras(V, normals, views, visible, spacing, size, groups, normalize, min_cos,
-                    ref_count=None):
-    """C_v (n, n_views) bool reduced to what the search along the normal can use.
+def _search_cameras(V, normals, views, visible, spacing, size, groups, normalize, ref_count=None):
+    """The counted pairs ``visible`` (n, n_views) bool (C_v after the grazing-view rule)
+    reduced to what the search along the normal can use.
 
     The search needs a (vertex, camera) pair to pass at every offset (inside the image, with
     contrast; :func:`_normal_search`), and a vertex to keep two textures or more
@@ -595,7 +595,7 @@ def _normal_search(V, normals, views, visible, edge_length, reference, size, spa
         visible[_counted(V, normals, views[c], vis_in[:, c], min_cos), c] = True
     # the middle offset first, then the outermost two, where most pairs that fail do
     visible = _search_cameras(V, normals, views, visible, spacing * edge_length, size,
-                              [(offs[k],), (offs[0], offs[-1])], normalize, min_cos, ref_count)
+                              [(offs[k],), (offs[0], offs[-1])], normalize, ref_count)
     # the 2k + 1 offsets are sampled and summed only at the vertices that can have a search
     # or an E_e (with a reference, a vertex whose every camera failed still has the
     # reference's textures: its E_e is theirs, the same at every offset)
