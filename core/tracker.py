@@ -99,7 +99,13 @@ class TrackerSettings:
     # max_iterations 40: frames rarely meet the tolerance, and on the small sample and kimono
     # captures 40 iterations tracked as well as 80 (worst-frame drift within 0.05 % of the
     # height, minimum IoU within 0.01; the ablation row "80 iterations" in BENCHMARKS.md) at
-    # half the cost.
+    # half the cost. 50 did no better over whole captures: kimono-full's worst-frame drift
+    # from the sensitivity section's starts (unjittered, seeds 1, 2, 3; ground truth) was
+    # 1.010, 1.033, 1.015, 1.047 % (0.961) against the defaults' 1.010, 1.041, 1.037, 1.005 %
+    # (0.947) (ad hoc at commit 5858024 on an AMD EPYC host; `./emc bench --captures kimono
+    # --skip-ablations --skip-variants --skip-issue3 --skip-speed --set
+    # integrator.max_iterations=50 --out-dir DIR --report DIR/BENCHMARKS.md` tracks the same
+    # starts).
     # fresh_scale: F_s normalised afresh at every iteration (core.forces, "F_s afresh").
     # collision_slide=1, collision_release="drift+silhouette": the contact guard lets
     # colliding vertices slide along what they touch, and the vertices its latest test held
@@ -319,7 +325,9 @@ class TrackerSettings:
     # turned compares with its texture unturned) did no better: 1.09 / 1.22. From the
     # frame-0 mesh of initial_search (below), kimono-full 1.075 -> 0.971 with weight 1.
     # BENCHMARKS.md's whole-capture variant "the paper's Eq. (3)" measures it with the other
-    # defaults.
+    # defaults. Weight 2 at commit 5858024 (AMD EPYC host, ad hoc as for max_iterations
+    # above): kimono-full 1.092 % from the unjittered start and 1.059 % from seed 1, against
+    # 1.010 and 1.041 % with weight 1.
     anchor_weight: float = 1.0
     # F_n's prediction turns each vertex's velocity by the rotation of the surface around it
     # from t-1 to t, q^t + R_v (q^t - q^{t-1}) (core.forces.inertia.local_rotations over the
