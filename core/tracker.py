@@ -140,10 +140,15 @@ class TrackerSettings:
     # alone, without the gradient after it, left the sample at 0.177 (it follows noise where
     # E_e is flat); +- 2 edges reached kimono's sleeves less well (0.61 with the search alone
     # against 0.38 with +- 3). BENCHMARKS.md's issue-3 section times frame 0.
-    # The search is what makes frame 0 slow at 1024x768: on dome-lkB (20 cameras, 19,654
-    # vertices) the search pass took 50.9 s of 62.0 (hull 4.7 s, gradient pass 4.1 s; ad hoc,
-    # one run; BENCHMARKS.md's issue-3 section times the whole, and `./emc bench --captures
-    # none --skip-speed --set NAME=VALUE --out-dir DIR --report FILE` times it with a setting).
+    # The search is what made frame 0 slow at 1024x768: on dome-lkB (20 cameras, 19,654
+    # vertices) the search pass took 50.9 s of 62.0 (hull 4.7 s, gradient pass 4.1 s; Intel
+    # Xeon host, ad hoc, one run; BENCHMARKS.md's issue-3 section times the whole, and
+    # `./emc bench --captures none --skip-speed --set NAME=VALUE --out-dir DIR --report FILE`
+    # times it with a setting). Since commit 5858024 it scores the 25 offsets only for the
+    # pairs that pass at the middle and outermost ones (core.forces.photometric,
+    # _search_cameras; same result): on an AMD EPYC host frame 0 went from 41.9 to 16.8 s,
+    # the search pass 7.4 s of it (ad hoc, one run each). The timings below are from
+    # before.
     # Measured ad hoc and not adopted: initial_search_steps=6 (13 offsets, 0.5 edge lengths
     # apart, instead of 25) took dome-lkB's frame 0 to 27.5 s (search pass 18.0 s, final mean
     # E_e 1.476 against 1.501); frame-0 error (mean distance to the ground truth, % of the
