@@ -607,7 +607,7 @@ def _normal_search(V, normals, views, visible, edge_length, reference, size, spa
     if reference is not None:
         ref = TextureStats(reference.count[sub], reference.sum[sub], reference.sumsq[sub])
     stats = _accumulate(V[sub], normals[sub], views, visible[sub], spacing * edge_length, size,
-                        offs, normalize, min_cos)
+                        offs, normalize, None)          # (the grazing-view rule is applied above)
     E = np.full((len(V), len(offs)), np.inf)
     if len(sub):
         E[sub] = np.stack([st.energy(ref) for st in stats], axis=1)       # (n, 2k + 1)
