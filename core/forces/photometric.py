@@ -10,7 +10,11 @@ Choices (the paper leaves them open):
   vertex, ``spacing`` apart (default 0.5 mean edge lengths, so the 3 x 3 patch spans one edge),
   projected into each camera with its full model (distortion included) and sampled bilinearly
   (``cv2.remap``) in **RGB**. The same 3D points are sampled in every camera, so the patches
-  correspond point for point, foreshortening included. The tangent frame is
+  correspond point for point, foreshortening included. A patch twice as wide reaches
+  farther but places less precisely: tracked with spacing 1.0 (the patches of t+1 and the
+  references alike), kimono-full's worst-frame drift went from 1.01 to 1.14 % and
+  crossing-full's from 0.92 to 1.37 % (ad hoc at commit 318d097 on an AMD EPYC host, from the
+  report's unjittered frame-0 meshes). The tangent frame is
   ``t1 = normalise(n x a)``, ``t2 = n x t1`` with ``a`` the world x axis (y if ``n`` is nearly
   parallel to x); its rotation about ``n`` does not matter among the cameras of one frame,
   which share it. Between ``t`` and ``t+1`` it does where the surface turns about its normal
