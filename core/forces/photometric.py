@@ -282,6 +282,16 @@ def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
     return tex.reshape(k, m, s * 3).astype(np.float32, copy=False), ok
 
 
+def _visibility_matrix(visible, V, views) -> np.ndarray:
+    """C_v as a (vertices x views) bool array, or :class:`ForceInputError` when its shape
+    does not match."""
+    visible = np.asarray(visible, bool)
+    if visible.shape != (len(V), len(views)):
+        raise ForceInputError(f"visibility has shape {visible.shape}, expected "
+                              f"({len(V)}, {len(views)}) (vertices x views)")
+    return visible
+
+
 def _counted(V, normals, view: View, visible_c, min_cos):
     """Vertices whose texture in ``view`` may count: visible there and, unless ``min_cos`` is
     None, seen at least that squarely (the grazing-view rule of the module docstring)."""
@@ -300,10 +310,7 @@ def _accumulate(V, normals, views, visible, spacing, size, offsets, normalize, m
     a few views at a time, so that no more than that many views' patches are held at once) and
     summed on this thread in view order, so the result does not depend on the threads."""
     V = np.asarray(V, np.float64)
-    visible = np.asarray(visible, bool)
-    if visible.shape != (len(V), len(views)):
-        raise ForceInputError(f"visibility has shape {visible.shape}, expected "
-                              f"({len(V)}, {len(views)}) (vertices x views)")
+    visible = _visibility_matrix(visible, V, views)
     n, m, D = len(V), len(offsets), 3 * size * size
 
     def one_view(c):
@@ -493,10 +500,7 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     2 D derivatives kept, float32).
     """
     V = np.asarray(V, np.float64)
-    visible = np.asarray(visible, bool)
-    if visible.shape != (len(V), len(views)):
-        raise ForceInputError(f"visibility has shape {visible.shape}, expected "
-                              f"({len(V)}, {len(views)}) (vertices x views)")
+    visible = _visibility_matrix(visible, V, views)
     n, D = len(V), 3 * size * size
     count = np.zeros(n)
     S = np.zeros((n, D))
@@ -585,16 +589,13 @@ def _normal_search(V, normals, views, visible, edge_length, reference, size, spa
                               f"got {search_steps} and {search_range}")
     V = np.asarray(V, np.float64)
     normals = np.asarray(normals, np.float64)
-    vis_in = np.asarray(visible, bool)
-    if vis_in.shape != (len(V), len(views)):
-        raise ForceInputError(f"visibility has shape {vis_in.shape}, expected "
-                              f"({len(V)}, {len(views)}) (vertices x views)")
+    vis_in = _visibility_matrix(visible, V, views)
     offs = np.linspace(-1.0, 1.0, 2 * k + 1) * float(search_range) * edge_length
     # every offset with the same cameras, so that the energies compare: a camera counts for
     # the vertex only where its patch is inside the image and has contrast at every offset
     # (one that reaches the background at some offset is left out at all of them)
     ref_count = reference.count if reference is not None else None
-    visible = np.zeros(np.shape(visible), bool)
+    visible = np.zeros_like(vis_in)
     for c in range(len(views)):
         visible[_counted(V, normals, views[c], vis_in[:, c], min_cos), c] = True
     # the middle offset first, then the outermost two, where most pairs that fail do
