@@ -299,8 +299,12 @@ class TrackerSettings:
     # photometric force, and where it cannot place a vertex the mesh lags (kimono's sleeves
     # and skin); from the flow, the mesh keeps whatever the flow got wrong along the surface
     # where no texture can correct it (crossing's uniform legs slide along their axes).
-    # Measured over whole captures in BENCHMARKS.md ("Whole-capture variants"): about the
-    # same as the defaults on kimono, worse on the sample and crossing, hence off by default.
+    # Measured over whole captures in BENCHMARKS.md ("Whole-capture variants"), from the
+    # unjittered frame-0 meshes: on the Intel host about the same as the defaults on kimono,
+    # worse on the sample and crossing, hence off by default; on the AMD EPYC host (commit
+    # 49f4dff) better on kimono-full (0.94 against 1.01 % worst-frame drift), worse on the
+    # sample (0.60 / 0.49) and crossing-full (0.96 / 0.92). Not yet tracked from the
+    # sensitivity section's other starts.
     warm_start: str = "none"
     # Levenberg-Marquardt damping of the motion flow's coarse rigid solves
     # (core.motion_flow.motion_flow ``damping``; its docstring says what larger values trade:
