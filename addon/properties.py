@@ -224,9 +224,10 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
     warm_start: BoolProperty(
         name="Start From Motion Flow",
         description="Start each frame's deformation at the motion flow's prediction instead of "
-                    "the previous frame's mesh: it can help where a costume lags behind the "
-                    "motion, but untextured limbs keep the flow's errors along their surface",
-        default=False)
+                    "the previous frame's mesh (off: the paper's loop): a costume lags less "
+                    "behind the motion, but untextured limbs keep more of the flow's errors "
+                    "along their surface",
+        default=True)
     texture_propagation: BoolProperty(
         name="Texture Leadership",
         description="Vertices with significant texture (Eq. 13) lead their surroundings "

@@ -292,20 +292,31 @@ class TrackerSettings:
     # uncertain along the surface, not across it. Measured in BENCHMARKS.md (ablation row
     # "isotropic drift dead zone").
     drift_normal: bool = True
-    # Where each frame's deformation starts (the paper's loop leaves it open): "none" at the
-    # mesh of t; "flow" at the motion flow's line ends (rigid clusters' fitted motion
-    # included), moved there through the fold and contact guards (core.deform.guarded_move).
-    # From the mesh of t, motions smaller than the drift dead zone are left to the
-    # photometric force, and where it cannot place a vertex the mesh lags (kimono's sleeves
-    # and skin); from the flow, the mesh keeps whatever the flow got wrong along the surface
-    # where no texture can correct it (crossing's uniform legs slide along their axes).
-    # Measured over whole captures in BENCHMARKS.md ("Whole-capture variants"), from the
-    # unjittered frame-0 meshes: on the Intel host about the same as the defaults on kimono,
-    # worse on the sample and crossing, hence off by default; on the AMD EPYC host (commit
-    # 49f4dff) better on kimono-full (0.94 against 1.01 % worst-frame drift), worse on the
-    # sample (0.60 / 0.49) and crossing-full (0.96 / 0.92). Not yet tracked from the
-    # sensitivity section's other starts.
-    warm_start: str = "none"
+    # Where each frame's deformation starts (the paper's loop leaves it open): "flow" (the
+    # default) at the motion flow's line ends (rigid clusters' fitted motion included), moved
+    # there through the fold and contact guards (core.deform.guarded_move); "none" at the mesh
+    # of t, as the paper's loop reads. From the mesh of t, motions smaller than the drift dead
+    # zone are left to the photometric force, and where it cannot place a vertex the mesh lags
+    # (kimono's sleeves and skin); from the flow, the mesh keeps whatever the flow got wrong
+    # along the surface where no texture can correct it (crossing's uniform legs slide along
+    # their axes). Worst-frame mean drift (%) from the sensitivity section's five starts
+    # (unjittered, seeds 1, 2, 3; ground truth), "none" -> "flow", on the AMD EPYC host at
+    # commit 02729ef (BENCHMARKS.md's sensitivity section for "none"; ad hoc for "flow", with
+    # bench.jittered_start / bench.truth_start and the same frame-0 meshes; the unjittered
+    # start: the whole-capture variant at 49f4dff): kimono-full
+    # 1.010, 1.041, 1.037, 1.005, 0.947 -> 0.940, 0.992, 0.957, 0.965, 0.909; crossing-full
+    # 0.92, 0.79, 0.77, 0.93, 0.82 -> 0.96, 0.955, 0.995, 0.999, 0.78; the sample (unjittered)
+    # 0.49 -> 0.60. "none" fails the 1 % criterion on kimono-full from four starts of five,
+    # "flow" passes it from all ten, with crossing-full's margin narrower: hence "flow". (On
+    # the earlier Intel host, from the unjittered starts alone, "flow" was about the same as
+    # "none" on kimono and worse on the sample and crossing.) Not adopted, ad hoc likewise:
+    # the flow's displacement along the vertex normal only (its reliable part, as for F_d's
+    # dead zone): kimono-full 1.035, 1.084, 1.095, 1.089, 1.039, crossing-full 1.49, 1.33,
+    # 1.50, 1.41, 1.38; half of the flow's displacement: kimono-full 1.105 and 1.076 from the
+    # unjittered start and seed 1 (stopped there).
+    # BENCHMARKS.md's whole-capture variant "the paper's loop: start at the mesh of t"
+    # measures "none" against the other defaults.
+    warm_start: str = "flow"
     # Levenberg-Marquardt damping of the motion flow's coarse rigid solves
     # (core.motion_flow.motion_flow ``damping``; its docstring says what larger values trade:
     # 0.5 recovers less of a known rotation than the function's default 0.05). The tracker

@@ -585,8 +585,8 @@ def bench_ablations(data: CaptureData, full_run: dict, settings, args, log=print
 FLOW_SUPPORT_NEXT = 0.5      # voxels: flow_accuracy's "support at t and t+1" when the run has it off
 
 CAPTURE_VARIANTS = {
-    "warm start from the flow": ["warm_start=flow"],
-    "warm start from the flow, 25 iterations": ["warm_start=flow", "integrator.max_iterations=25"],
+    "the paper's loop: start at the mesh of t": ["warm_start=none"],
+    "25 iterations": ["integrator.max_iterations=25"],
     "flow damping 0.05": ["flow_damping=0.05"],
     "contact guard without sliding or releasing": ["integrator.collision_slide=0",
                                                    "integrator.collision_release="],
@@ -1180,10 +1180,11 @@ def build_report(results: dict, plots: str = "docs/benchmarks") -> str:
               "Each variant tracks the whole capture from the defaults' frame-0 mesh (the effect of "
               "these choices builds up over the frames, which the five-frame ablations above cannot "
               "show); drift, IoU and self-intersections as in the capture sections, *legs apart* "
-              "as in \"Legs that cross and touch\". *warm start*: `TrackerSettings.warm_start` "
-              "(each frame's deformation starts from the motion flow's prediction instead of the "
-              "mesh of t); *flow damping*: the motion flow's coarse rigid solves "
-              "(`core.motion_flow`, `damping`).", "", _section_run(var), ""]
+              "as in \"Legs that cross and touch\". *start at the mesh of t*: "
+              "`TrackerSettings.warm_start` (by default each frame's deformation starts from the "
+              "motion flow's prediction; the paper's loop starts it at the mesh of t); "
+              "*flow damping*: the motion flow's coarse rigid solves (`core.motion_flow`, "
+              "`damping`).", "", _section_run(var), ""]
         L += variants_table(var) + [""]
     sens = results.get("sensitivity")
     if sens:
