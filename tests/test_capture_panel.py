@@ -127,7 +127,7 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     e.forces.zeta, e.tracking.max_iterations, e.initial.vertices = 0.0, 7, 333
     e.tracking.classify_motion, e.tracking.stiffen = False, 3.5
     e.tracking.flow_support, e.tracking.drift_normal = 0.0, False
-    e.tracking.warm_start, e.tracking.anchor_weight = True, 1.5
+    e.tracking.warm_start, e.tracking.anchor_weight = False, 1.5
     e.tracking.inertia_rotation, e.tracking.photometric_every = False, 1
     e.initial.normal_search, e.initial.normal_search_steps = 0.0, 6
     e.initial.photometric_every = 2
@@ -136,7 +136,8 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     s = tracker_settings(e)
     assert (s.weights.zeta, s.integrator.max_iterations, s.vertices) == (0.0, 7, 333)
     assert (s.classify_motion, s.stiffen) == (False, 3.5)
-    assert (s.flow_support, s.drift_normal, s.warm_start) == (0.0, False, "flow")
+    assert (s.flow_support, s.drift_normal, s.warm_start) == (0.0, False, "none")
+    assert TrackerSettings().warm_start == "flow"
     assert s.anchor_weight == 1.5 and s.initial_search == 0.0
     assert (s.initial_search_steps, s.initial_photometric_every) == (6, 2)
     assert s.inertia_rotation is False and TrackerSettings().inertia_rotation is True
