@@ -300,17 +300,17 @@ class TrackerSettings:
     # (kimono's sleeves and skin); from the flow, the mesh keeps whatever the flow got wrong
     # along the surface where no texture can correct it (crossing's uniform legs slide along
     # their axes). Worst-frame mean drift (%) from the sensitivity section's five starts
-    # (unjittered, seeds 1, 2, 3; ground truth), "none" -> "flow", on the AMD EPYC host at
-    # commit 02729ef (BENCHMARKS.md's sensitivity section for "none"; ad hoc for "flow", with
-    # bench.jittered_start / bench.truth_start and the same frame-0 meshes; the unjittered
-    # start: the whole-capture variant at 49f4dff): kimono-full
+    # (unjittered, seeds 1, 2, 3; ground truth), "none" -> "flow", on the AMD EPYC host
+    # (BENCHMARKS.md's sensitivity section: for "none" the report at 5858024, for "flow" the
+    # one at d770d78, which made it the default): kimono-full
     # 1.010, 1.041, 1.037, 1.005, 0.947 -> 0.940, 0.992, 0.957, 0.965, 0.909; crossing-full
     # 0.92, 0.79, 0.77, 0.93, 0.82 -> 0.96, 0.955, 0.995, 0.999, 0.78; the sample (unjittered)
     # 0.49 -> 0.60. "none" fails the 1 % criterion on kimono-full from four starts of five,
     # "flow" passes it from all ten, with crossing-full's margin narrower: hence "flow". (On
     # the earlier Intel host, from the unjittered starts alone, "flow" was about the same as
-    # "none" on kimono and worse on the sample and crossing.) Not adopted, ad hoc likewise:
-    # the flow's displacement along the vertex normal only (its reliable part, as for F_d's
+    # "none" on kimono and worse on the sample and crossing.) Not adopted, ad hoc at 02729ef
+    # from the same five frame-0 meshes (bench.jittered_start, bench.truth_start): the flow's
+    # displacement along the vertex normal only (its reliable part, as for F_d's
     # dead zone): kimono-full 1.035, 1.084, 1.095, 1.089, 1.039, crossing-full 1.49, 1.33,
     # 1.50, 1.41, 1.38; half of the flow's displacement: kimono-full 1.105 and 1.076 from the
     # unjittered start and seed 1 (stopped there).
