@@ -315,7 +315,11 @@ class TrackerSettings:
     # 1.50, 1.41, 1.38; half of the flow's displacement: kimono-full 1.105 and 1.076 from the
     # unjittered start and seed 1 (stopped there).
     # BENCHMARKS.md's whole-capture variant "the paper's loop: start at the mesh of t"
-    # measures "none" against the other defaults.
+    # measures "none" against the other defaults. Its cost: on the scale capture at 14,723
+    # vertices, frames 1-3 tracked twice with each value in one process (alternating, from
+    # one frame-0 mesh; ad hoc at 8226ca1), "flow" took 12.5 s per frame against 11.5 s
+    # (medians of six frames, ratio 1.09; the frames ranged 9.1-12.7 s with "none"), every
+    # frame running its 40 iterations either way.
     warm_start: str = "flow"
     # Levenberg-Marquardt damping of the motion flow's coarse rigid solves
     # (core.motion_flow.motion_flow ``damping``; its docstring says what larger values trade:
