@@ -186,8 +186,8 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
         description="Also move with their neighbours the vertices whose constant-velocity "
                     "prediction lies inside the next frame's visual hull farther than this many "
                     "of its voxels from its surface (where two parts touch, the hull bridges "
-                    "them); 0 turns it off (the default; measured in BENCHMARKS.md)",
-        default=0.0, min=0.0, soft_max=2.0, precision=2)
+                    "them); 0 turns it off (measured in BENCHMARKS.md)",
+        default=0.5, min=0.0, soft_max=2.0, precision=2)
     visibility_erode: IntProperty(
         name="Visibility Erosion",
         description="While tracking, a camera stops counting for the vertices within this "

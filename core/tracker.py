@@ -275,8 +275,8 @@ class TrackerSettings:
     # The same on the hull of t+1, for where the vertices are expected there (Eq. (10)'s
     # prediction 2 q^t - q^(t-1); core.tracker.flow_support): a vertex predicted inside that
     # hull farther than this many voxels from its surface will be hidden where two parts
-    # touch, and its nearest hull points are on the surface bridging the contact. 0: off
-    # (the default). On crossing-full's tracked meshes at 73f1f81, frames 10 -> 11 (the legs
+    # touch, and its nearest hull points are on the surface bridging the contact. 0: off.
+    # Default 0.5 voxels. On crossing-full's tracked meshes at 73f1f81, frames 10 -> 11 (the legs
     # touch), the flow's mean error on the legs' vertices within 3 % of the height of the
     # other leg fell from 6.2 and 6.1 % of the height to 1.2 and 1.4 % with 0.5 voxels
     # (ad hoc, against the ground truth's motion); BENCHMARKS.md's "Motion flow" tables give
@@ -285,9 +285,17 @@ class TrackerSettings:
     # kimono-full's rose from 0.94 to 0.96 %: crossing-full 1.09, 1.01, 0.91, 1.02, 1.03,
     # kimono-full 0.97, 0.99, 1.03, 0.94, 0.88; with visibility_erode=1 too,
     # eroding around every unseen vertex (not adopted, see there) crossing-full 1.01, 0.98,
-    # 0.99, 0.94, 1.22, kimono-full 1.04, 0.98, 0.99, 0.99, 0.85.
-    # Row "flow support at t+1 too" in "Whole-capture variants".
-    flow_support_next: float = 0.0
+    # 0.99, 0.94, 1.22, kimono-full 1.04, 0.98, 0.99, 0.99, 0.85. With the start from the
+    # flow (warm_start="flow", below) the flow's errors at a contact enter each frame's
+    # start, and dropping the lines hidden at t+1 paid on both captures, at every one of the
+    # sensitivity section's five starts (unjittered, seeds 1, 2, 3; ground truth;
+    # worst-frame mean drift %, 0 -> 0.5; ad hoc at bbb22a8 with bench.jittered_start /
+    # bench.truth_start, the unjittered start from BENCHMARKS.md's whole-capture variant at
+    # d770d78): crossing-full 0.96, 0.955, 0.995, 0.999, 0.78 -> 0.78, 0.76, 0.82, 0.81,
+    # 0.72; kimono-full 0.94, 0.99, 0.96, 0.96, 0.91 -> 0.93, 0.94, 0.95, 0.93, 0.88 (minimum
+    # IoU 0.955 or more); the sample 0.60 -> 0.62. Hence 0.5. Row "no flow support at t+1"
+    # in "Whole-capture variants" measures 0 against the other defaults.
+    flow_support_next: float = 0.5
     # F_d's dead zone on its tangential part only (core.forces.drift): the registration is
     # uncertain along the surface, not across it. Measured in BENCHMARKS.md (ablation row
     # "isotropic drift dead zone").

@@ -131,7 +131,7 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     e.tracking.inertia_rotation, e.tracking.photometric_every = False, 1
     e.initial.normal_search, e.initial.normal_search_steps = 0.0, 6
     e.initial.photometric_every = 2
-    e.tracking.flow_support_next, e.tracking.visibility_erode = 0.5, 0
+    e.tracking.flow_support_next, e.tracking.visibility_erode = 0.25, 0
     e.silhouette.method, e.silhouette.key = 'CHROMA', 'BLUE'
     s = tracker_settings(e)
     assert (s.weights.zeta, s.integrator.max_iterations, s.vertices) == (0.0, 7, 333)
@@ -142,7 +142,8 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     assert (s.initial_search_steps, s.initial_photometric_every) == (6, 2)
     assert s.inertia_rotation is False and TrackerSettings().inertia_rotation is True
     assert s.photometric_every == 1 and TrackerSettings().photometric_every == 2
-    assert (s.flow_support_next, s.visibility_erode) == (0.5, 0)
+    assert (s.flow_support_next, s.visibility_erode) == (0.25, 0)
+    assert TrackerSettings().flow_support_next == 0.5
     assert TrackerSettings().visibility_erode == 1
     assert (silhouette_settings(e).method, silhouette_settings(e).key) == ("chroma", "blue")
     assert "silhouette" in EMC_PG_settings.bl_rna.properties

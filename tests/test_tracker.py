@@ -273,11 +273,12 @@ def test_frame_zero_reports_and_removes_pairs_the_hull_remesh_made(capture, fold
 
 def test_flow_support_on_the_hull_of_t_plus_1(capture):
     """flow_support_next: a vertex whose predicted position lies deep inside the hull of t+1
-    loses its support; on its surface it keeps it; 0 (the default) ignores the prediction."""
+    loses its support; on its surface it keeps it; 0 ignores the prediction (0.5, the
+    default, is the tolerance tried here)."""
     loader = FrameLoader(capture)
     f0, f1 = loader.frame(0), loader.frame(1)
-    s = _settings()
-    assert s.flow_support_next == 0.0
+    s = _settings(flow_support_next=0.0)
+    assert tracker.TrackerSettings().flow_support_next == 0.5
     hull0, hull1 = tracker.flow_hull(f0, s), tracker.flow_hull(f1, s)
     X = hull0[0]
     base, _ = tracker.flow_support(X, hull0, f0, s)

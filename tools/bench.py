@@ -594,7 +594,7 @@ CAPTURE_VARIANTS = {
     "the paper's Eq. (10): inertia along straight lines": ["inertia_rotation=off"],
     "the paper's loop: F_e at every iteration": ["photometric_every=1"],
     "the paper's C_v: no erosion": ["visibility_erode=0"],
-    "flow support at t+1 too": [f"flow_support_next={FLOW_SUPPORT_NEXT}"],
+    "no flow support at t+1": ["flow_support_next=0"],
 }
 
 
@@ -1057,7 +1057,7 @@ def flow_table(flow: dict) -> list[str]:
         L[-2] += (f" *Support at t and t+1* also drops the vertices whose predicted position "
                   f"(2 q^t - q^(t-1)) lies inside the hull of t+1 more than "
                   f"{flow['tolerance_next_voxels']} voxels from its surface "
-                  "(`flow_support_next`; off by default).")
+                  "(`flow_support_next`, on by default).")
     L += ["| part | GT motion (= not moving) | flow error, every vertex | flow error, with support | "
           "vertices with support |" + (" flow error, support at t and t+1 | vertices with it |" if nxt else ""),
           "|---|---|---|---|---|" + ("---|---|" if nxt else "")]
