@@ -310,11 +310,13 @@ class TrackerSettings:
     # their axes). Worst-frame mean drift (%) from the sensitivity section's five starts
     # (unjittered, seeds 1, 2, 3; ground truth), "none" -> "flow", on the AMD EPYC host
     # (BENCHMARKS.md's sensitivity section: for "none" the report at 5858024, for "flow" the
-    # one at d770d78, which made it the default): kimono-full
+    # one at d770d78, which made it the default; both with flow_support_next=0, before it
+    # became 0.5, see there): kimono-full
     # 1.010, 1.041, 1.037, 1.005, 0.947 -> 0.940, 0.992, 0.957, 0.965, 0.909; crossing-full
     # 0.92, 0.79, 0.77, 0.93, 0.82 -> 0.96, 0.955, 0.995, 0.999, 0.78; the sample (unjittered)
     # 0.49 -> 0.60. "none" fails the 1 % criterion on kimono-full from four starts of five,
-    # "flow" passes it from all ten, with crossing-full's margin narrower: hence "flow". (On
+    # "flow" passes it from all five on both captures, with crossing-full's margin narrower:
+    # hence "flow". (On
     # the earlier Intel host, from the unjittered starts alone, "flow" was about the same as
     # "none" on kimono and worse on the sample and crossing.) Not adopted, ad hoc at 02729ef
     # from the same five frame-0 meshes (bench.jittered_start, bench.truth_start): the flow's
