@@ -28,6 +28,21 @@ synthetic sphere a handful of vertices (texture discontinuities, vertices seen b
 only) keep trading F_e against F_i at ~0.1 edge lengths per iteration for ever while the 99th
 percentile falls below 0.01; ``tol_percentile=100`` is the strict rule.
 
+Plateau rule (optional, ``plateau_window`` > 0; off by default and for tracking, where it was
+measured and left off, see :class:`core.tracker.TrackerSettings`): the iterations are taken in
+blocks of ``plateau_window``; when a block's mean ``tol_percentile`` displacement has not
+fallen by ``plateau_tol`` (relative) below the lowest block mean so far, the mesh has stopped
+settling and only jitters at the noise floor of the normalised forces, so the deformation stops
+there (the last iterate is kept). Why: with every force divided by its largest magnitude, the
+vertices never come to rest; on the full-size kimono and crossing captures the 99th-percentile
+step fell for 10 to 20 iterations and then held at 0.06-0.13 edge lengths, far above ``tol``,
+while the frame's drift after 15 iterations was within 0.03 % of the height of that after 40.
+But the drift left in each frame carries into the next: over whole captures the rule tracked
+worse than 40 iterations (crossing-full 1.14-1.30 % against 0.72-0.82 %), so it is a way to
+trade accuracy for time, not the tracker's default. The displacement series has the period of
+the visibility refresh (every ``refresh_every`` = 5 iterations, the step jumps just after it)
+and of F_e's evaluation (every other iteration), hence blocks rather than single iterations.
+
 Energy rule (optional, ``energy_patience`` > 0; on for the intra-frame deformation of frame 0,
 see :class:`core.tracker.TrackerSettings`): with F_e on, the mean E_e over the vertices that
 have it is recorded at every iteration; when it has not reached a new low (by ``energy_tol``,
@@ -176,10 +191,17 @@ class IntegratorSettings:
     collision_release: str = ""          # forces the guard's held vertices lose, "+"-joined
     energy_patience: int = 0
     energy_tol: float = 0.005
+    plateau_window: int = 0              # iterations per block of the plateau rule (0: off)
+    plateau_tol: float = 0.1             # relative fall a block's mean must make
     fresh_scale: str = ""                # forces normalised afresh (core.forces; tracking: F_s)
 
     def __post_init__(self):
         self.released_forces()
+        if int(self.plateau_window) < 0:
+            raise ValueError(f"plateau_window={self.plateau_window}: expected 0 (off) or a "
+                             "number of iterations")
+        if not 0.0 <= float(self.plateau_tol) < 1.0:
+            raise ValueError(f"plateau_tol={self.plateau_tol}: expected a relative fall in [0, 1)")
         if int(self.collision_slide) < 0:
             raise ValueError(f"collision_slide={self.collision_slide}: expected 0 or more rounds")
 
@@ -438,7 +460,7 @@ class DeformResult:
     timings: dict = field(default_factory=dict)           # name -> total seconds
     contacts: dict = field(default_factory=dict)          # the contact guard's counts
     energy: list = field(default_factory=list)            # mean E_e per iteration (F_e on)
-    stopped_by: str = "max_iterations"                    # "displacement", "energy", "callback"
+    stopped_by: str = "max_iterations"                    # "displacement", "plateau", "energy", "callback"
     best_iteration: int | None = None                     # the iterate returned (energy rule)
 
 
@@ -665,6 +687,7 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     ever_released = released.copy()
     raw, extra = {}, {}
     best_E, best_V, since_best = np.inf, None, 0
+    best_block = np.inf        # the plateau rule's lowest block mean so far
     fold_normals = None        # (positions, their unit face normals) from the fold guard
     for it in range(int(s.max_iterations)):
         if it and s.collision_every > 0 and it % s.collision_every == 0:
@@ -741,6 +764,13 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
         if quiet >= s.patience:
             result.converged, result.stopped_by = True, "displacement"
             break
+        w = int(s.plateau_window)
+        if w > 0 and (it + 1) % w == 0:
+            block = float(np.mean(result.displacement_percentile[-w:]))
+            if block > best_block * (1.0 - s.plateau_tol):
+                result.converged, result.stopped_by = True, "plateau"
+                break
+            best_block = min(best_block, block)
     V, u = guard(V, u)
     result.V = V
     result.contacts = guard.stats

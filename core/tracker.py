@@ -106,6 +106,15 @@ class TrackerSettings:
     # --skip-ablations --skip-variants --skip-issue3 --skip-speed --set
     # integrator.max_iterations=50 --out-dir DIR --report DIR/BENCHMARKS.md` tracks the same
     # starts).
+    # The plateau rule (core.deform; plateau_window=5, plateau_tol=0.1) stops a frame once its
+    # steps no longer fall, after 15-25 iterations on the full-size captures, but is off: the
+    # drift it leaves grows over the frames. From the sensitivity section's five starts
+    # (unjittered, seeds 1, 2, 3; ground truth), kimono-full 0.93, 0.92, 0.94, 0.91; 1.06 %
+    # and crossing-full 1.14, 1.25, 1.30, 1.17; 1.15 % (against 0.93, 0.94, 0.95, 0.93; 0.88
+    # and 0.78, 0.76, 0.82, 0.81; 0.72 % with 40), though within a frame the drift after 15
+    # iterations was within 0.03 % of the height of that after 40. A fixed 20 iterations,
+    # unjittered: kimono-full 0.95 %, crossing-full 0.93 % (ad hoc at commit 768a955 on an AMD
+    # EPYC host; BENCHMARKS.md, whole-capture variant "stop at the step's plateau").
     # fresh_scale: F_s normalised afresh at every iteration (core.forces, "F_s afresh").
     # collision_slide=1, collision_release="drift+silhouette": the contact guard lets
     # colliding vertices slide along what they touch, and the vertices its latest test held
@@ -737,7 +746,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
 
     ts = time.perf_counter()
     diag = {"frame": int(frame.number), "stage": "track", "iterations": int(res.iterations),
-            "converged": bool(res.converged),
+            "converged": bool(res.converged), "stopped_by": res.stopped_by,
             "force_means": res.force_means,
             "rigid_clusters": n_clusters,
             "flow_supported": support_info,

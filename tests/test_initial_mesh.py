@@ -89,6 +89,28 @@ def test_energy_rule_with_f_e_reused_judges_fresh_evaluations_only(scene):
     assert _two_sided(V, F)[0] < 0.25 * _two_sided(V0, F)[0]
 
 
+def test_plateau_rule_stops_when_a_block_of_steps_no_longer_falls(scene):
+    """With plateau_window, the deformation stops at the end of the first block whose mean
+    99th-percentile step has not fallen by plateau_tol below every earlier block's, and the
+    stop is that block's last iterate (nothing is rolled back)."""
+    V0, F = icosphere(3, 1.0)
+    rng = np.random.default_rng(0)
+    V0 = V0 * (1.06 + 0.01 * rng.standard_normal((len(V0), 1)))
+    seen = []
+    s = IntegratorSettings(plateau_window=5, plateau_tol=0.1, tol=0.0)      # no other rule
+    V, _, diag = initial_mesh(V0, F, scene, iterations=200, settings=s,
+                              callback=lambda i, X, d: seen.append(X.copy()) and False)
+    n = diag["iterations"]
+    assert diag["stopped_by"] == "plateau" and diag["converged"] and n < 200 and n % 5 == 0
+    blocks = np.array(diag["displacement_percentile"]).reshape(-1, 5).mean(axis=1)
+    assert blocks[-1] > 0.9 * blocks[:-1].min()                 # the last block did not fall
+    assert np.all(blocks[1:-1] <= 0.9 * np.minimum.accumulate(blocks[:-2]))  # every other did
+    np.testing.assert_array_equal(V, seen[-1])
+    assert _two_sided(V, F)[0] < 0.25 * _two_sided(V0, F)[0]
+    with pytest.raises(ValueError, match="plateau_tol"):
+        IntegratorSettings(plateau_window=5, plateau_tol=1.0)
+
+
 def test_fit_template_from_a_shrunken_mesh(scene):
     V0, F = icosphere(3, 0.95)
     V, _, diag = fit_template(V0, F, scene, iterations=120)
