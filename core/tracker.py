@@ -243,7 +243,11 @@ class TrackerSettings:
     # 1.07 / 1.16 %. Those crossing-full figures differ from the ad-hoc ones above only by
     # 46c2c28, which changed the inertia rotations by 7e-13: from the unjittered frame-0 mesh,
     # 2 gives 0.96 % with the rotations before it and 1.07 % after (ad hoc; the frames agree
-    # to 0.01 % up to frame 10). Crossing-full's worst frame is that sensitive.
+    # to 0.01 % up to frame 10). Crossing-full's worst frame is that sensitive. 3 again with
+    # the flow start and flow support at t+1 (ad hoc at 768a955, the same five starts):
+    # kimono-full 1.05, 0.97, 0.95, 0.95, 0.93 (the unjittered start fails) and crossing-full
+    # 0.89, 0.80, 0.87, 0.79, 0.74, against 0.93, 0.94, 0.95, 0.93, 0.88 and 0.78, 0.76,
+    # 0.82, 0.81, 0.72 with 2.
     photometric_every: int = 2
     # Mean edge lengths around a flow line's end where F_d is zero (core.forces.drift). The
     # geometric motion flow is uncertain along the surface by about half the motion; with no
