@@ -163,7 +163,7 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
     max_iterations: IntProperty(
         name="Iterations",
         description="Maximum deformation iterations per frame (it stops earlier at equilibrium)",
-        default=40, min=1, soft_max=1000)
+        default=25, min=1, soft_max=1000)
     visibility_scale: FloatProperty(
         name="Visibility Scale",
         description="Depth maps for the visibility test at this fraction of the image size "

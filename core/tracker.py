@@ -96,25 +96,30 @@ class TrackerSettings:
     # tol 0.03 edge lengths: on the sample the 99th-percentile step of a frame's deformation
     # settles at a noise floor of 0.02-0.025 edge lengths (F_e against F_i), so the integrator's
     # default 0.01 would never be reached and every frame would run to max_iterations.
-    # max_iterations 40: frames rarely meet the tolerance, and on the small sample and kimono
-    # captures 40 iterations tracked as well as 80 (worst-frame drift within 0.05 % of the
-    # height, minimum IoU within 0.01; the ablation row "80 iterations" in BENCHMARKS.md) at
-    # half the cost. 50 did no better over whole captures: kimono-full's worst-frame drift
-    # from the sensitivity section's starts (unjittered, seeds 1, 2, 3; ground truth) was
-    # 1.010, 1.033, 1.015, 1.047 % (0.961) against the defaults' 1.010, 1.041, 1.037, 1.005 %
-    # (0.947) (ad hoc at commit 5858024 on an AMD EPYC host; `./emc bench --captures kimono
-    # --skip-ablations --skip-variants --skip-issue3 --skip-speed --set
-    # integrator.max_iterations=50 --out-dir DIR --report DIR/BENCHMARKS.md` tracks the same
-    # starts).
+    # max_iterations 25: frames rarely meet the tolerance. With each frame starting from the
+    # motion flow's prediction (warm_start) the mesh starts near its place, and 25 iterations
+    # tracked as well as 40, with 25/40 of the deformation's work. Worst-frame drift (%) from the
+    # sensitivity section's five starts (unjittered, seeds 1, 2, 3; ground truth), 25 against
+    # 40 (ad hoc at 768a955 on an AMD EPYC host, the same frame-0 meshes as BENCHMARKS.md at
+    # 6ab70a8): kimono-full 0.92, 0.93, 0.92, 0.93, 0.84 against 0.93, 0.94, 0.95, 0.93, 0.88;
+    # crossing-full 0.85, 0.92, 0.79, 0.83, 0.83 against 0.78, 0.76, 0.82, 0.81, 0.72. So the
+    # worst of the ten, 0.93 against 0.95, with minimum IoU 0.957 or more either way; crossing
+    # is worse on average by 0.07 % of the height, kimono better by 0.03. 20 iterations,
+    # unjittered: kimono-full 0.95, crossing-full 0.93. Before the flow start (the paper's
+    # loop, from the mesh of t) 40 were needed: on the small sample and kimono captures 40
+    # tracked as well as 80 (the ablation row "80 iterations" in BENCHMARKS.md), and 28
+    # or 20 raised crossing-full's worst-frame drift from 0.89 % to 1.26 % and 1.66 %
+    # (docs/method.md). BENCHMARKS.md's whole-capture variant "40 iterations" measures 40
+    # against the other defaults.
     # The plateau rule (core.deform; plateau_window=5, plateau_tol=0.1) stops a frame once its
     # steps no longer fall, after 15-25 iterations on the full-size captures, but is off: the
     # drift it leaves grows over the frames. From the sensitivity section's five starts
     # (unjittered, seeds 1, 2, 3; ground truth), kimono-full 0.93, 0.92, 0.94, 0.91; 1.06 %
     # and crossing-full 1.14, 1.25, 1.30, 1.17; 1.15 % (against 0.93, 0.94, 0.95, 0.93; 0.88
-    # and 0.78, 0.76, 0.82, 0.81; 0.72 % with 40), though within a frame the drift after 15
-    # iterations was within 0.03 % of the height of that after 40. A fixed 20 iterations,
-    # unjittered: kimono-full 0.95 %, crossing-full 0.93 % (ad hoc at commit 768a955 on an AMD
-    # EPYC host; BENCHMARKS.md, whole-capture variant "stop at the step's plateau").
+    # and 0.78, 0.76, 0.82, 0.81; 0.72 % with 40, the default then), though within a frame
+    # the drift after 15 iterations was within 0.03 % of the height of that after 40 (ad hoc
+    # at commit 768a955 on an AMD EPYC host; BENCHMARKS.md, whole-capture variant "stop at the
+    # step's plateau").
     # fresh_scale: F_s normalised afresh at every iteration (core.forces, "F_s afresh").
     # collision_slide=1, collision_release="drift+silhouette": the contact guard lets
     # colliding vertices slide along what they touch, and the vertices its latest test held
@@ -128,7 +133,7 @@ class TrackerSettings:
     # 1.36 % (against 1.19 % with F_d alone), released until the next test only (the
     # default) 1.16 % / 0.949 and crossing-full 1.25 % / 0.963.
     integrator: IntegratorSettings = field(default_factory=lambda: IntegratorSettings(
-        max_iterations=40, tol=0.03, fresh_scale="silhouette", collision_slide=1,
+        max_iterations=25, tol=0.03, fresh_scale="silhouette", collision_slide=1,
         collision_release="drift+silhouette"))
     # The intra-frame deformation of frame 0 stops by the energy rule (core.deform: mean E_e
     # without a new low by 0.5 % for 4 iterations; it returns the best iterate), within 60.

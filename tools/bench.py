@@ -586,7 +586,7 @@ FLOW_SUPPORT_NEXT = 0.5      # voxels: flow_accuracy's "support at t and t+1" wh
 
 CAPTURE_VARIANTS = {
     "the paper's loop: start at the mesh of t": ["warm_start=none"],
-    "25 iterations": ["integrator.max_iterations=25"],
+    "40 iterations": ["integrator.max_iterations=40"],
     "stop at the step's plateau": ["integrator.plateau_window=5", "integrator.plateau_tol=0.1"],
     "flow damping 0.05": ["flow_damping=0.05"],
     "contact guard without sliding or releasing": ["integrator.collision_slide=0",
