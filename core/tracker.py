@@ -98,7 +98,9 @@ class TrackerSettings:
     # default 0.01 would never be reached and every frame would run to max_iterations.
     # max_iterations 25: frames rarely meet the tolerance. With each frame starting from the
     # motion flow's prediction (warm_start) the mesh starts near its place, and 25 iterations
-    # tracked as well as 40, with 25/40 of the deformation's work. Worst-frame drift (%) from the
+    # tracked as well as 40, with 25/40 of the deformation's work: a frame of the scale
+    # capture at 14,723 vertices took 6.9 s against 9.4 s (ratio 0.73; frames 1-2 twice each
+    # in one process, alternating; ad hoc at 0278cfe). Worst-frame drift (%) from the
     # sensitivity section's five starts (unjittered, seeds 1, 2, 3; ground truth), 25 against
     # 40 (ad hoc at 768a955 on an AMD EPYC host, the same frame-0 meshes as BENCHMARKS.md at
     # 6ab70a8): kimono-full 0.92, 0.93, 0.92, 0.93, 0.84 against 0.93, 0.94, 0.95, 0.93, 0.88;
