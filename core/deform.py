@@ -460,7 +460,7 @@ class DeformResult:
     timings: dict = field(default_factory=dict)           # name -> total seconds
     contacts: dict = field(default_factory=dict)          # the contact guard's counts
     energy: list = field(default_factory=list)            # mean E_e per iteration (F_e on)
-    stopped_by: str = "max_iterations"                    # "displacement", "plateau", "energy", "callback"
+    stopped_by: str = "max_iterations"    # or "displacement", "plateau", "energy", "callback"
     best_iteration: int | None = None                     # the iterate returned (energy rule)
 
 
@@ -688,6 +688,7 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     raw, extra = {}, {}
     best_E, best_V, since_best = np.inf, None, 0
     best_block = np.inf        # the plateau rule's lowest block mean so far
+    window = int(s.plateau_window)
     fold_normals = None        # (positions, their unit face normals) from the fold guard
     for it in range(int(s.max_iterations)):
         if it and s.collision_every > 0 and it % s.collision_every == 0:
@@ -764,9 +765,8 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
         if quiet >= s.patience:
             result.converged, result.stopped_by = True, "displacement"
             break
-        w = int(s.plateau_window)
-        if w > 0 and (it + 1) % w == 0:
-            block = float(np.mean(result.displacement_percentile[-w:]))
+        if window > 0 and (it + 1) % window == 0:
+            block = float(np.mean(result.displacement_percentile[-window:]))
             if block > best_block * (1.0 - s.plateau_tol):
                 result.converged, result.stopped_by = True, "plateau"
                 break

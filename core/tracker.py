@@ -106,7 +106,8 @@ class TrackerSettings:
     # 6ab70a8): kimono-full 0.92, 0.93, 0.92, 0.93, 0.84 against 0.93, 0.94, 0.95, 0.93, 0.88;
     # crossing-full 0.85, 0.92, 0.79, 0.83, 0.83 against 0.78, 0.76, 0.82, 0.81, 0.72. So the
     # worst of the ten, 0.93 against 0.95, with minimum IoU 0.957 or more either way; crossing
-    # is worse on average by 0.07 % of the height, kimono better by 0.03. 20 iterations,
+    # is worse on average by 0.07 % of the height, kimono better by 0.03 (BENCHMARKS.md's
+    # sensitivity section at 0278cfe, with 25, reproduced these runs exactly). 20 iterations,
     # unjittered: kimono-full 0.95, crossing-full 0.93. Before the flow start (the paper's
     # loop, from the mesh of t) 40 were needed: on the small sample and kimono captures 40
     # tracked as well as 80 (the ablation row "80 iterations" in BENCHMARKS.md), and 28
@@ -295,9 +296,9 @@ class TrackerSettings:
     # The same on the hull of t+1, for where the vertices are expected there (Eq. (10)'s
     # prediction 2 q^t - q^(t-1); core.tracker.flow_support): a vertex predicted inside that
     # hull farther than this many voxels from its surface will be hidden where two parts
-    # touch, and its nearest hull points are on the surface bridging the contact. 0: off.
-    # Default 0.5 voxels. On crossing-full's tracked meshes at 73f1f81, frames 10 -> 11 (the legs
-    # touch), the flow's mean error on the legs' vertices within 3 % of the height of the
+    # touch, and its nearest hull points are on the surface bridging the contact. 0: off;
+    # default 0.5 voxels. On crossing-full's tracked meshes at 73f1f81, frames 10 -> 11 (the
+    # legs touch), the flow's mean error on the legs' vertices within 3 % of the height of the
     # other leg fell from 6.2 and 6.1 % of the height to 1.2 and 1.4 % with 0.5 voxels
     # (ad hoc, against the ground truth's motion); BENCHMARKS.md's "Motion flow" tables give
     # it per capture (column "support at t and t+1"). Tracked (ad hoc, the five starts of
