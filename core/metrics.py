@@ -36,7 +36,8 @@ from .mesh import _as_F, _as_V, edges, face_areas, face_normals, self_intersecti
 from .visibility import render, render_depth
 
 __all__ = [
-    "MetricsError", "closest_points_on_mesh", "point_mesh_distance", "sample_surface",
+    "MetricsError", "closest_points_on_mesh", "point_mesh_distance", "points_near_mesh",
+    "sample_surface",
     "surface_distance", "Binding", "bind_to_surface", "correspondence_drift", "drift_components",
     "silhouette_coverage", "silhouette_iou", "silhouette_ious", "texture_error",
     "self_intersection_count", "topology_constant", "Stopwatch", "stage_timer",
@@ -253,6 +254,24 @@ class _TriangleIndex:
         best_f[rows[better]] = f[np.arange(len(rows)), j][better]
         return dk[:, -1]
 
+    def near(self, P, distance: float) -> np.ndarray:
+        """(N,) bool: exactly ``query(P)[3] < distance``, decided by the bounds of each level
+        where they suffice. A triangle is never farther from ``p`` than its centroid (which
+        lies on it), so a centroid nearer than ``distance`` decides yes; no triangle of a level
+        is nearer than ``d_1 - r_max`` (its nearest centroid, its largest radius), so where
+        every level's bound is ``>= distance`` the answer is no. Only the points left between
+        the two are searched exactly, and a point's search does not depend on the others."""
+        yes = np.zeros(len(P), bool)
+        maybe = np.zeros(len(P), bool)
+        for _, tree, r_max in self.levels:
+            d1 = tree.query(P, k=1, workers=-1)[0]
+            yes |= d1 < distance
+            maybe |= d1 - r_max < distance
+        todo = np.flatnonzero(maybe & ~yes)
+        if todo.size:
+            yes[todo] = self.query(P[todo])[3] < distance
+        return yes
+
     def query(self, P, k: int = 16):
         n = len(P)
         PT = np.ascontiguousarray(P.T)
@@ -348,6 +367,37 @@ def point_mesh_distance(P, V, F, k: int = 16) -> np.ndarray:
     V, F = _check_mesh(V, F)
     P = np.asarray(P, dtype=np.float64).reshape(-1, 3)
     return _TriangleIndex(V, F).query(P, k)[3]
+
+
+def points_near_mesh(P, V, F, distance: float) -> np.ndarray:
+    """Which points lie nearer than ``distance`` to the surface of mesh ``(V, F)``.
+
+    The same answer as ``point_mesh_distance(P, V, F) < distance``, for less work: most points
+    are decided by a bound from the nearest triangle centroids, and only those the bounds leave
+    open are measured exactly (see :class:`_TriangleIndex`).
+
+    Parameters
+    ----------
+    P : (N, 3) array_like
+        Query points (world units).
+    V : (n, 3) float64
+    F : (m, 3) int32
+    distance : float
+        World units.
+
+    Returns
+    -------
+    (N,) bool
+
+    Examples
+    --------
+    >>> V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float); F = np.array([[0, 1, 2]])
+    >>> points_near_mesh([[0.2, 0.2, 0.5], [0.2, 0.2, 3.0]], V, F, 1.0).tolist()
+    [True, False]
+    """
+    V, F = _check_mesh(V, F)
+    P = np.asarray(P, dtype=np.float64).reshape(-1, 3)
+    return _TriangleIndex(V, F).near(P, float(distance))
 
 
 def sample_surface(V, F, n: int, seed: int = 0):

@@ -525,15 +525,21 @@ def hull_support(X, hull_V, hull_F, tolerance: float, inside=None, min_fraction:
     fraction : float
         The fraction of points with support.
     """
-    from .metrics import point_mesh_distance
+    from .metrics import points_near_mesh
 
     X = _as_points(X, "X")
     if not float(tolerance) > 0:
         raise MotionFlowError(f"support tolerance must be > 0, got {tolerance}")
-    d = point_mesh_distance(X, np.asarray(hull_V, np.float64), np.asarray(hull_F, np.int32))
-    on = d < float(tolerance)
-    if inside is not None:
-        on |= ~np.asarray(inside, bool)
+    hull_V, hull_F = np.asarray(hull_V, np.float64), np.asarray(hull_F, np.int32)
+    if inside is None:
+        on = points_near_mesh(X, hull_V, hull_F, tolerance)
+    else:
+        # only the points inside can lose their support: the others are not measured
+        inside = np.asarray(inside, bool)
+        if inside.shape != (len(X),):
+            raise MotionFlowError(f"inside has shape {inside.shape}, expected ({len(X)},)")
+        on = ~inside
+        on[inside] = points_near_mesh(X[inside], hull_V, hull_F, tolerance)
     frac = float(on.mean())
     if frac < float(min_fraction):
         return None, frac

@@ -94,6 +94,25 @@ def test_closest_points_exact_vs_brute_force():
     np.testing.assert_allclose(np.linalg.norm(P - q1, axis=1), ref, rtol=0, atol=1e-12)
 
 
+
+def test_points_near_mesh_matches_the_exact_distance():
+    rng = np.random.default_rng(2)
+    V, F = M.icosphere(2)
+    V = V * [1.0, 0.6, 1.3] + rng.normal(0, 0.03, V.shape)
+    V = np.vstack([V, [[3, -4, 0], [3, 4, 0], [3.01, 0, 6]]])      # a second size level
+    F = np.vstack([F, [[len(V) - 3, len(V) - 2, len(V) - 1]]]).astype(np.int32)
+    P = np.vstack([rng.normal(0, 1.2, (600, 3)), rng.normal(0, 6, (200, 3))])
+    d = brute_force_distance(P, V, F)
+    for dist in (0.02, 0.1, 0.5, 2.0):
+        near = MT.points_near_mesh(P, V, F, dist)
+        np.testing.assert_array_equal(near, d < dist)
+        assert 0 < near.sum() < len(P)          # both answers occur at every distance
+    # points closer to a triangle than to every centroid, right at the threshold's two sides
+    P = np.array([[0.2, 0.2, 0.099], [0.2, 0.2, 0.101]])
+    T = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    assert MT.points_near_mesh(P, T, [[0, 1, 2]], 0.1).tolist() == [True, False]
+
+
 # -- surface distance ------------------------------------------------------------------------
 def test_surface_distance_of_a_mesh_to_itself_is_zero():
     V, F = M.icosphere(3)
