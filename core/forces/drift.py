@@ -8,8 +8,9 @@ The motion flow (:mod:`core.motion_flow`) gives one line per vertex of the mesh 
 * ``l_v`` is the line nearest to ``q`` (point-to-segment distance), found with a cKDTree over
   points sampled along every line every ``spacing`` (default: half the median distance between
   neighbouring line starts, i.e. about half an edge), then the exact segment distance to the
-  lines of the ``k`` nearest samples. The true nearest line is missed only when ``k`` samples of
-  other lines are nearer than ``spacing / 2`` plus the true distance.
+  lines of the ``k`` nearest samples (default :data:`NEAREST_SAMPLES`, 4). The true nearest
+  line is missed only when ``k`` samples of other lines are nearer than ``spacing / 2`` plus
+  the true distance.
 * ``p`` is the point of ``l_v`` nearest to ``q``, ``t* = clip((q - s).u / |u|^2, 0, 1)``,
   ``u = e - s``.
 
@@ -43,12 +44,20 @@ from ..threads import map_threads, worker_count
 from . import ForceInputError
 
 __all__ = ["FlowLines", "nearest_points_on_segments", "line_potential", "nearest_lines", "drift_force",
-           "drift_energy"]
+           "drift_energy", "NEAREST_SAMPLES"]
 
 _FORMS = ("end", "paper")
 
 #: fewest points per block of FlowLines.nearest's parallel search (smaller queries run whole)
 _MIN_BLOCK = 2000
+
+#: Samples whose lines are measured exactly in the nearest-line search (``k``). The tree query
+#: is most of the search's cost and grows with ``k``. Measured on the scale capture at 14,723
+#: vertices, at the first, 13th and 25th iterations of a tracked frame: k = 3, 4, 6 and 8 gave
+#: the nearest line of k = 16 for every vertex, k = 2 missed it for 0.01 % of them and k = 1
+#: for 1.2 %; the search took 24 ms with k = 4 against 50 ms with k = 8 (one thread). 4 keeps
+#: one sample of margin over the smallest exact count.
+NEAREST_SAMPLES = 4
 
 
 def nearest_points_on_segments(q, s, e):
@@ -122,7 +131,7 @@ class FlowLines:
         self.sample_line = line
         self.tree = cKDTree(s[line] + t[:, None] * (e - s)[line])
 
-    def nearest(self, q, k: int = 8) -> np.ndarray:
+    def nearest(self, q, k: int = NEAREST_SAMPLES) -> np.ndarray:
         """Index (n,) of the line nearest to each point of ``q`` (exact segment distance among
         the lines of the ``k`` nearest samples).
 
@@ -148,7 +157,8 @@ class FlowLines:
         return cand[np.arange(len(q)), np.argmin(d2, axis=1)]
 
 
-def nearest_lines(q, starts, ends, spacing: float | None = None, k: int = 8) -> np.ndarray:
+def nearest_lines(q, starts, ends, spacing: float | None = None,
+                  k: int = NEAREST_SAMPLES) -> np.ndarray:
     """Index (n,) of the line of ``starts -> ends`` nearest to each point of ``q``
     (:class:`FlowLines` built and queried once)."""
     return FlowLines(starts, ends, spacing).nearest(q, k)
