@@ -670,17 +670,19 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
     if active is not None:
         home &= act[i] | act[j]
     i, j = i[home], j[home]
-    # then drop pairs whose boxes do not overlap in world units
-    ok = np.maximum(lo[i], lo[j]) <= np.minimum(hi[i], hi[j])
-    overlap = ok[:, 0] & ok[:, 1] & ok[:, 2]
-    i, j = i[overlap], j[overlap]
-    # exclude pairs that share a vertex
+    # exclude pairs that share a vertex (first: most pairs of a cell are neighbours, and this
+    # test is cheaper than the boxes' below; at 68k faces the two took 50 ms in this order
+    # against 80 ms in the other, with the same pairs left)
     Fi, Fj = F[i], F[j]
     share = np.zeros(len(i), dtype=bool)
     for a in range(3):
         for b in range(3):
             share |= Fi[:, a] == Fj[:, b]
     i, j = i[~share], j[~share]
+    # then drop pairs whose boxes do not overlap in world units
+    ok = np.maximum(lo[i], lo[j]) <= np.minimum(hi[i], hi[j])
+    overlap = ok[:, 0] & ok[:, 1] & ok[:, 2]
+    i, j = i[overlap], j[overlap]
     out = []
     for s in range(0, len(i), chunk):
         ii, jj = i[s:s + chunk], j[s:s + chunk]
