@@ -490,7 +490,7 @@ _HALVINGS = 4       # rounds of the contact guard that back off by halves before
 class _ContactGuard:
     """The contact guard of the module docstring: keeps the mesh free of intersecting faces."""
 
-    def __init__(self, V, F, settings: IntegratorSettings):
+    def __init__(self, V, F, settings: IntegratorSettings, start_pairs=None):
         from .mesh import intersecting_pairs, vertex_adjacency
 
         self.F = F
@@ -502,7 +502,12 @@ class _ContactGuard:
         self.last_held = np.zeros(len(V), bool)    # the vertices the last call held back
         t0 = time.perf_counter()
         self.enabled = settings.collision_every > 0
-        start = intersecting_pairs(V, F) if self.enabled else np.zeros((0, 2), np.int64)
+        if not self.enabled:
+            start = np.zeros((0, 2), np.int64)
+        elif start_pairs is not None:     # known to the caller: not tested again
+            start = np.asarray(start_pairs, np.int64).reshape(-1, 2)
+        else:
+            start = intersecting_pairs(V, F)
         # pairs that already intersect at the start (a user template, say) are tolerated:
         # only new pairs are held back
         self.tolerated = _pair_keys(start, len(F))
@@ -603,7 +608,7 @@ def _pair_keys(P, m: int) -> np.ndarray:
     return P[:, 0] * np.int64(m) + P[:, 1]
 
 
-def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None):
+def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None, start_pairs=None):
     """Move an intersection-free mesh ``V`` to ``V_target`` under the integrator's guards.
 
     The fold guard and the contact guard of the module docstring treat the whole move as one
@@ -612,6 +617,10 @@ def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None):
     (then all the way), so the result is free of intersecting face pairs whenever ``V`` is.
     Used to start a frame's deformation from a prediction
     (:class:`core.tracker.TrackerSettings` ``warm_start``).
+
+    ``start_pairs`` ((p, 2) int, optional): the intersecting face pairs of ``V`` when the
+    caller knows them (an empty array for a mesh a contact guard has just cleared), so that
+    ``V`` is not tested again.
 
     Returns
     -------
@@ -628,14 +637,15 @@ def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None):
     if s.fold_angle < 180.0:
         Vn, u, _ = _undo_folds(V, Vn, u, F, np.cos(np.radians(s.fold_angle)), s.fold_passes)
     if s.collision_every > 0:
-        guard = _ContactGuard(V, F, s)
+        guard = _ContactGuard(V, F, s, start_pairs)
         Vn, u = guard(Vn, u)
     held = int(np.count_nonzero(np.any(Vn != target, axis=1)))
     return Vn, held
 
 
 def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
-           force_hook: Callable | None = None, callback: Callable | None = None) -> DeformResult:
+           force_hook: Callable | None = None, callback: Callable | None = None,
+           start_pairs=None) -> DeformResult:
     """Deform ``V`` until the forces of ``model`` are in equilibrium (Sec. 2.4 step 4).
 
     Parameters
@@ -650,6 +660,10 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
         iteration's ``E_e`` when F_e is on.
     callback : callable, optional
         ``callback(iteration, V, max_displacement)`` after each iteration; returning True stops.
+    start_pairs : (p, 2) int, optional
+        The intersecting face pairs of ``V`` when the caller knows them (empty for a mesh that
+        :func:`guarded_move` or an earlier deformation's contact guard has just cleared): the
+        contact guard then tolerates these without testing ``V`` again.
 
     Returns
     -------
@@ -664,10 +678,10 @@ def deform(V, model: ForceModel, settings: IntegratorSettings | None = None,
     Runs with the BLAS libraries limited to one thread (:func:`core.threads.blas_threads`).
     """
     with blas_threads():
-        return _deform(V, model, settings, force_hook, callback)
+        return _deform(V, model, settings, force_hook, callback, start_pairs)
 
 
-def _deform(V, model, settings, force_hook, callback) -> DeformResult:
+def _deform(V, model, settings, force_hook, callback, start_pairs) -> DeformResult:
     s = settings or IntegratorSettings()
     V = np.array(V, dtype=np.float64)
     V_start = V.copy()
@@ -681,7 +695,7 @@ def _deform(V, model, settings, force_hook, callback) -> DeformResult:
     state = None
     quiet = 0
     result = DeformResult(V, 0, False)
-    guard = _ContactGuard(V, model.F, s)
+    guard = _ContactGuard(V, model.F, s, start_pairs)
     release = s.released_forces()
     released = np.zeros(len(V), bool)      # the vertices the guard's latest test held
     ever_released = released.copy()

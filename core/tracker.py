@@ -459,6 +459,7 @@ class _State:
     frame_number: int
     hull: tuple | None = None  # the flow hull (V, F) of t when it was carved for the last frame
     anchor: "_FirstFrameTextures | None" = None   # see TrackerSettings.anchor_weight
+    clean: bool = False        # q^t is known to have no intersecting face pairs (tested)
 
 
 class _FirstFrameTextures:
@@ -747,12 +748,17 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
     # warm start (see TrackerSettings.warm_start): the frame's deformation starts from the
     # flow's prediction, through the integrator's fold and contact guards
+    # q^t is intersection-free when the frame before counted it so: then neither guard tests
+    # it again, and the warm start's result is intersection-free too (its guard's induction)
+    known = np.zeros((0, 2), np.int64) if state.clean else None
     V_start, held = V_t, None
     if settings.warm_start == "flow" and flow is not None:
         ts = time.perf_counter()
-        V_start, held = guarded_move(V_t, V_t + (flow[1] - flow[0]), F, settings.integrator)
+        V_start, held = guarded_move(V_t, V_t + (flow[1] - flow[0]), F, settings.integrator,
+                                     start_pairs=known)
         stages["warm_start"] = time.perf_counter() - ts
-    res = deform(V_start, model, settings.integrator, force_hook=leader, callback=callback)
+    res = deform(V_start, model, settings.integrator, force_hook=leader, callback=callback,
+                 start_pairs=known)
     stages.update({k: float(v) for k, v in res.timings.items()})
     stages["deform"] = res.seconds
 
@@ -959,7 +965,8 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
             res.diagnostics["read_ahead_seconds"] = read_seconds
             if cancel is not None and cancel.is_set():
                 return
-            state = _State(F, state.rest, res.V, state.V, frame, f, res.flow_hull, anchor)
+            state = _State(F, state.rest, res.V, state.V, frame, f, res.flow_hull, anchor,
+                           clean=res.diagnostics.get("self_intersections") == 0)
             yield res
 
 

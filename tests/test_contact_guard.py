@@ -169,3 +169,39 @@ def test_collision_release_names_forces():
     assert IntegratorSettings(collision_release="drift+inertia").released_forces() == ("drift", "inertia")
     with pytest.raises(ValueError, match="collision_slide"):
         IntegratorSettings(collision_slide=-1)
+
+
+def test_known_start_pairs_are_not_tested_again_and_change_nothing(monkeypatch):
+    """start_pairs (what the tracker passes when the frame before left q^t clean): the guard
+    skips its test of the start, and the result is the one the test would have given, for a
+    clean start and for one with pairs to tolerate."""
+    from elastic_mesh_capture.core import mesh
+
+    real = mesh.intersecting_pairs
+    full_tests = []
+    monkeypatch.setattr(mesh, "intersecting_pairs",
+                        lambda *a, **k: full_tests.append(k.get("active") is None) or real(*a, **k))
+    s = IntegratorSettings(max_iterations=15, tol=0.0, fold_angle=180.0, divergence_travel=10.0,
+                           collision_every=5)
+    for gap in (0.3, -0.05):
+        V, F, half = two_spheres(gap=gap)
+        model = PushTogether(V, F, half)
+        start = real(V, F)
+        assert (len(start) > 0) == (gap < 0)
+        full_tests.clear()
+        tested = deform(V, model, s)
+        n_tested = full_tests.count(True)
+        full_tests.clear()
+        known = deform(V, model, s, start_pairs=start)
+        assert full_tests.count(True) == n_tested - 1, gap
+        assert np.array_equal(known.V, tested.V), gap
+        assert known.contacts["checks"] == tested.contacts["checks"] == 3
+    V, F, half = two_spheres(gap=0.3)
+    target = V + np.where(np.arange(len(V))[:, None] < half, 1.0, -1.0) * np.array([0.5, 0, 0])
+    full_tests.clear()
+    tested, held = guarded_move(V, target, F, IntegratorSettings())
+    n_tested = full_tests.count(True)
+    full_tests.clear()
+    known, held_known = guarded_move(V, target, F, IntegratorSettings(), start_pairs=np.zeros((0, 2)))
+    assert full_tests.count(True) == n_tested - 1
+    assert np.array_equal(known, tested) and held_known == held > 0
