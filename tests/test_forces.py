@@ -280,6 +280,32 @@ def test_repulsion_pushes_close_sheets_apart():
     assert repulsive_force(V, empty, E)[1] == 0
 
 
+def test_repulsion_over_part_of_the_mesh_matches_eq_12_pair_by_pair():
+    """V_empty a random part of two close sheets: the force is Eq. (12) summed over the pairs
+    of V_empty nearer than l_min(v) and outside the 3-ring, computed here one pair at a time."""
+    from elastic_mesh_capture.core.forces.repulsive import shortest_incident_edge
+
+    V1, F1 = _sheet(6, 0.0)
+    V2, F2 = _sheet(6, 0.5, offset=36)
+    V = np.vstack([V1, V2]); F = np.vstack([F1, F2])
+    V = V + np.random.default_rng(3).normal(0, 0.05, V.shape)
+    E = edges(F)
+    empty = np.random.default_rng(4).random(len(V)) < 0.6
+    ring = ring_neighbourhood(E, len(V), 3).toarray() != 0
+    lmin = shortest_incident_edge(V, E)
+    want, n_pairs = np.zeros_like(V), 0
+    for v in np.flatnonzero(empty):
+        for w in np.flatnonzero(empty):
+            d = V[w] - V[v]
+            dist = np.linalg.norm(d)
+            if 0 < dist < lmin[v] and not ring[v, w]:
+                want[v] -= d / dist ** 3
+                n_pairs += 1
+    f, pairs = repulsive_force(V, empty, E)
+    assert pairs == n_pairs > 10
+    np.testing.assert_allclose(f, want, rtol=1e-12, atol=1e-12)
+
+
 def test_repulsion_never_between_geodesic_neighbours():
     # a strip of 2 x 21 vertices (unit edges) folded into a hairpin at column 10: the two arms
     # lie 0.5 apart. Columns 9 and 11 are 2 rings apart across the bend and closer than l_min;

@@ -44,16 +44,13 @@ def shortest_incident_edge(V, edges_) -> np.ndarray:
 
 
 def _in_sparse(R: sp.csr_matrix, i, j) -> np.ndarray:
-    """Vectorised ``R[i, j] != 0`` for index arrays."""
+    """Vectorised ``R[i, j] != 0`` for index arrays (scipy's element lookup: a search in each
+    pair's row, without touching the rest of the matrix)."""
     if len(i) == 0:
         return np.zeros(0, bool)
-    n = R.shape[1]
-    rows = np.repeat(np.arange(R.shape[0], dtype=np.int64), np.diff(R.indptr))
-    keys = rows * n + R.indices.astype(np.int64)            # sorted (csr, sorted indices)
-    q = np.asarray(i, np.int64) * n + np.asarray(j, np.int64)
-    pos = np.searchsorted(keys, q)
-    pos = np.minimum(pos, len(keys) - 1)
-    return keys[pos] == q
+    if getattr(R, "format", None) != "csr":
+        R = sp.csr_matrix(R)
+    return np.asarray(R[np.asarray(i, np.int64), np.asarray(j, np.int64)]).ravel() != 0
 
 
 def repulsive_force(V, empty, edges_, neighbourhood: sp.csr_matrix | None = None, rings: int = 3):
@@ -87,7 +84,9 @@ def repulsive_force(V, empty, edges_, neighbourhood: sp.csr_matrix | None = None
     idx = np.flatnonzero(empty)
     if len(idx) < 2:
         return F, 0
-    lmin = shortest_incident_edge(V, edges_)
+    # l_min of the vertices of V_empty, from the edges that touch one (the others' is not used)
+    E = np.asarray(edges_, np.int64)
+    lmin = shortest_incident_edge(V, E[empty[E[:, 0]] | empty[E[:, 1]]])
     r = float(np.max(lmin[idx][np.isfinite(lmin[idx])], initial=0.0))
     if not r > 0:
         return F, 0
