@@ -522,3 +522,23 @@ def test_normalizer_fresh_forces_are_rescaled_every_call():
     np.testing.assert_allclose(np.linalg.norm(p, axis=1), 0.1)
     zero = n("silhouette", np.zeros((20, 3)))
     assert np.all(zero == 0)                         # nothing to amplify
+
+
+@pytest.mark.parametrize("dist", [None, [-0.2, 0.05, 0.001, -0.002, 0.01]])
+def test_projection_jacobian_matches_finite_differences_of_the_projection(dist):
+    """F_e's chain rule starts from d uv / d X (photometric.projection_jacobian): against
+    central differences of Camera.project, with skew, off-axis points and lens distortion."""
+    from elastic_mesh_capture.core.capture import Camera
+    from elastic_mesh_capture.core.forces.photometric import projection_jacobian
+
+    c, s = np.cos(0.4), np.sin(0.4)
+    R = np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]]) @ np.array([[1, 0, 0], [0, c, s], [0, -s, c]])
+    cam = Camera("cam", 640, 480, [[700, 3.0, 330], [0, 690, 245], [0, 0, 1]], dist, R, [0.1, -0.2, 4.0])
+    X = np.random.default_rng(5).uniform(-1, 1, (50, 3))
+    uv, J = projection_jacobian(cam, X)
+    np.testing.assert_allclose(uv, cam.project(X), rtol=0, atol=1e-9)
+    h = 1e-6
+    for j in range(3):
+        d = np.zeros(3); d[j] = h
+        num = (cam.project(X + d) - cam.project(X - d)) / (2 * h)
+        np.testing.assert_allclose(J[:, :, j], num, rtol=1e-5, atol=1e-3)
