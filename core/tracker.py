@@ -61,7 +61,7 @@ from .forces.inertia import local_rotations
 from .forces.smoothness import Springs, springs_for_mesh
 from .initial_mesh import fit_template, initial_mesh
 from .mesh import edges as mesh_edges
-from .mesh import ring_neighbourhood, vertex_normals
+from .mesh import is_manifold, ring_neighbourhood, vertex_normals
 from .metrics import self_intersection_count, silhouette_iou
 from .motion_flow import hull_support, motion_flow
 from .visibility import render_depths, visible_vertices
@@ -460,6 +460,20 @@ class _State:
     hull: tuple | None = None  # the flow hull (V, F) of t when it was carved for the last frame
     anchor: "_FirstFrameTextures | None" = None   # see TrackerSettings.anchor_weight
     clean: bool = False        # q^t is known to have no intersecting face pairs (tested)
+    closed: bool | None = None  # F closed and consistently oriented (is_closed(), once a run)
+
+    def is_closed(self) -> bool:
+        """Whether ``F`` is a closed, consistently oriented mesh (:func:`core.mesh.is_manifold`),
+        computed once and carried to the next frames' states."""
+        if self.closed is None:
+            self.closed = is_manifold(self.F)
+        return self.closed
+
+    def after(self, res: FrameResult, frame: Frame) -> "_State":
+        """The state for the next frame: ``res``, tracked onto ``frame``, becomes q^t."""
+        return _State(self.F, self.rest, res.V, self.V, frame, res.frame, res.flow_hull,
+                      self.anchor, clean=res.diagnostics.get("self_intersections") == 0,
+                      closed=self.closed)
 
 
 class _FirstFrameTextures:
@@ -497,8 +511,13 @@ def first_frame_textures(rest, F, frame: Frame | None, settings: TrackerSettings
                                settings.visibility_erode)
 
 
-def _frame_iou(V, F, frame: Frame, supersample: int) -> dict:
-    ious = map_threads(lambda v: float(silhouette_iou(V, F, v.camera, v.mask, supersample)),
+def _frame_iou(V, F, frame: Frame, supersample: int, closed: bool = False) -> dict:
+    """Silhouette IoU per camera. For a ``closed``, consistently oriented mesh the faces turned
+    away from the camera are not rendered: a ray that meets such a surface crosses it as often
+    inwards as outwards, so every covered pixel is covered by a face turned towards the
+    camera, and the silhouette is the same for about half the faces."""
+    ious = map_threads(lambda v: float(silhouette_iou(V, F, v.camera, v.mask, supersample,
+                                                      cull_backfaces=closed)),
                        frame.views)
     return {v.camera.name: x for v, x in zip(frame.views, ious)}
 
@@ -775,7 +794,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
             "repulsion_pairs": int(res.extras.get("repulsion_pairs", 0) or 0),
             "contact_guard": res.contacts,
             "cameras": [c.name for c in frame.cameras],
-            "silhouette_iou": _frame_iou(res.V, F, frame, settings.iou_supersample)}
+            "silhouette_iou": _frame_iou(res.V, F, frame, settings.iou_supersample,
+                                         state.is_closed())}
     # the contact guard's last test already counted the result's intersections
     n_int = res.contacts.get("final_intersecting_pairs")
     diag["self_intersections"] = int(self_intersection_count(res.V, F) if n_int is None else n_int)
@@ -965,8 +985,7 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
             res.diagnostics["read_ahead_seconds"] = read_seconds
             if cancel is not None and cancel.is_set():
                 return
-            state = _State(F, state.rest, res.V, state.V, frame, f, res.flow_hull, anchor,
-                           clean=res.diagnostics.get("self_intersections") == 0)
+            state = state.after(res, frame)
             yield res
 
 

@@ -231,6 +231,27 @@ def test_mesh_exactly_inside_its_own_mask_gives_iou_one():
     assert list(ious) == rig.names and all(0.95 < v < 1.0 for v in ious.values())
 
 
+def test_closed_mesh_coverage_is_the_same_from_its_front_faces_alone():
+    """What the tracker's IoU diagnostics rely on: a closed, consistently oriented mesh covers
+    the same pixels with its back faces culled, folded and in either orientation (a ray that
+    meets it crosses it inwards as often as outwards)."""
+    V, F = M.icosphere(3)
+    V = V * [1.0, 0.5, 1.4]
+    V = V + 0.25 * np.sin(3 * V[:, [1, 2, 0]])           # bumps that hide parts of the surface
+    for faces in (F, F[:, ::-1]):
+        assert M.is_manifold(faces)
+        for cam in ring(5):
+            full = MT.silhouette_coverage(V, faces, cam, supersample=2)
+            culled = MT.silhouette_coverage(V, faces, cam, supersample=2, cull_backfaces=True)
+            assert full.sum() > 100
+            np.testing.assert_array_equal(culled, full)
+    # an open mesh is not covered by its front faces alone: the inside of the cut shows
+    keep = V[F].mean(1)[:, 0] < 0.5
+    cam = look_at([4, 0, 0])
+    assert (MT.silhouette_coverage(V, F[keep], cam, 2, cull_backfaces=True).sum()
+            < MT.silhouette_coverage(V, F[keep], cam, 2).sum())
+
+
 def _square_coverage(x0, x1, y0, y1, W, H):
     """Exact fraction of each pixel ([x-0.5, x+0.5] x [y-0.5, y+0.5]) inside the rectangle."""
     cx = np.clip(np.minimum(np.arange(W) + 0.5, x1) - np.maximum(np.arange(W) - 0.5, x0), 0, 1)

@@ -237,7 +237,7 @@ def part_b(n_frames, vertex_counts):
             c0 = time.process_time()
             res = _tr.track_frame(state, fr, settings, springs0)
             cpu.append(time.process_time() - c0)
-            state = _tr._State(F, state.rest, res.V, state.V, fr, fr.number, anchor=anchor)
+            state = state.after(res, fr)
             diags.append(res.diagnostics)
         secs = [d["seconds"] for d in diags]
         its = [d["iterations"] for d in diags]
