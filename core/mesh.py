@@ -591,6 +591,65 @@ def _tri_tri_intersect(A, B):
     return hit
 
 
+def _face_cells(ilo, ihi, dims, faces=None):
+    """The grid entries of faces ``faces`` (all when None) with cell boxes ``ilo``..``ihi``
+    (per face, inclusive): the cell index of every (face, covered cell) entry, the face, and
+    the entry's "the face starts here" bits (see :func:`intersecting_pairs`)."""
+    f = np.arange(len(ilo)) if faces is None else np.asarray(faces, np.int64)
+    lo3 = ilo[f]
+    span = ihi[f] - lo3 + 1
+    ncell = span.prod(axis=1)
+    e = np.repeat(np.arange(len(f)), ncell)
+    k = np.arange(int(ncell.sum())) - np.repeat(np.cumsum(ncell) - ncell, ncell)
+    sx, sy = span[e, 0], span[e, 1]
+    cx = lo3[e, 0] + k % sx
+    cy = lo3[e, 1] + (k // sx) % sy
+    cz = lo3[e, 2] + k // (sx * sy)
+    cell = (cz * dims[1] + cy) * dims[0] + cx
+    # Each pair is kept only in the cell holding the low corner of the two boxes' overlap in
+    # cell coordinates, max(ilo_i, ilo_j) per axis. Both faces cover the cell, so both ilo are
+    # <= its coordinate, and the max equals it exactly when one of the two faces starts there:
+    # a bit per axis and entry ("the face starts in this cell"), or-ed over the pair.
+    start = ((cx == lo3[e, 0]).astype(np.uint8) | ((cy == lo3[e, 1]).astype(np.uint8) << 1)
+             | ((cz == lo3[e, 2]).astype(np.uint8) << 2))
+    return cell, f[e], start
+
+
+#: largest grid (cells) for which :func:`_faces_sharing_cells` marks cells densely
+_DENSE_CELLS = 1 << 24
+
+
+def _faces_sharing_cells(act, ilo, ihi, dims):
+    """Sorted indices of a set of faces that holds every face covering a grid cell some face
+    of ``act`` covers (the faces that can pair with an active one), or None (every face) when
+    the grid is too large to mark densely.
+
+    A face whose box spans at most two cells along each axis covers a cell ``h`` only if its
+    first cell is ``h - d`` with ``d`` in ``{0, 1}^3``: those eight shifts of the active faces'
+    cells are marked, and a face is kept when its first cell is marked or its box is larger,
+    so the other faces' cells are never enumerated. With 50 active faces among 68k (spread
+    over the mesh) a partial test took 26 ms instead of 55 ms (same process), with the
+    same pairs; the cost left is the boxes of every face."""
+    a = np.flatnonzero(act)
+    if len(a) == 0:
+        return a
+    nx, ny, nz = (int(d) for d in dims)
+    if nx * ny * nz > _DENSE_CELLS:
+        return None
+    cell, _, _ = _face_cells(ilo, ihi, dims, a)
+    hx, hy, hz = cell % nx, (cell // nx) % ny, cell // (nx * ny)
+    mark = np.zeros(nx * ny * nz, bool)
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                ok = (hx >= dx) & (hy >= dy) & (hz >= dz)
+                mark[((hz[ok] - dz) * ny + hy[ok] - dy) * nx + hx[ok] - dx] = True
+    span = ihi - ilo
+    big = (span[:, 0] > 1) | (span[:, 1] > 1) | (span[:, 2] > 1)
+    first = (ilo[:, 2] * ny + ilo[:, 1]) * nx + ilo[:, 0]
+    return np.flatnonzero(mark[first] | big)
+
+
 def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_000,
                        active=None) -> np.ndarray:
     """Pairs of faces that intersect, excluding pairs that share a vertex.
@@ -634,29 +693,18 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
     ilo = np.floor((lo - origin) / cell_size).astype(np.int64)
     ihi = np.floor((hi - origin) / cell_size).astype(np.int64)
     dims = ihi.max(axis=0) + 1
-    span = ihi - ilo + 1
-    ncell = span.prod(axis=1)
-    tri = np.repeat(np.arange(len(F)), ncell)
-    # enumerate each face's covered cells
-    k = np.arange(int(ncell.sum())) - np.repeat(np.cumsum(ncell) - ncell, ncell)
-    sx, sy = span[tri, 0], span[tri, 1]
-    cx = ilo[tri, 0] + k % sx
-    cy = ilo[tri, 1] + (k // sx) % sy
-    cz = ilo[tri, 2] + k // (sx * sy)
-    cell = (cz * dims[1] + cy) * dims[0] + cx
-    # Each pair is kept only in the cell holding the low corner of the two boxes' overlap in
-    # cell coordinates, max(ilo_i, ilo_j) per axis. Both faces cover the cell, so both ilo are
-    # <= its coordinate, and the max equals it exactly when one of the two faces starts there:
-    # a bit per axis and entry ("the face starts in this cell"), or-ed over the pair.
-    start = ((cx == ilo[tri, 0]).astype(np.uint8) | ((cy == ilo[tri, 1]).astype(np.uint8) << 1)
-             | ((cz == ilo[tri, 2]).astype(np.uint8) << 2))
+    act = None
+    faces = None                                    # the faces listed in the grid (None: all)
+    if active is not None:
+        act = np.asarray(active, bool)
+        if len(act) != len(F):
+            raise MeshError(f"active has {len(act)} entries for {len(F)} faces")
+        faces = _faces_sharing_cells(act, ilo, ihi, dims)
+    cell, tri, start = _face_cells(ilo, ihi, dims, faces)
     if active is not None:
         # only the cells an active face covers can hold a pair to test: the others' entries
         # are dropped before pairing (the grid is the full test's, so the pairs found are
         # exactly those of the full test that involve an active face)
-        act = np.asarray(active, bool)
-        if len(act) != len(F):
-            raise MeshError(f"active has {len(act)} entries for {len(F)} faces")
         n_cells = int(dims.prod())
         if n_cells <= 64 * len(cell) + 1_000_000:
             hot = np.zeros(n_cells, bool)

@@ -156,6 +156,21 @@ def test_intersecting_pairs_with_active_faces_is_the_full_test_restricted_to_the
         act = rng.random(len(F2)) < frac
         got = {tuple(p) for p in M.intersecting_pairs(V2, F2, active=act)}
         assert got == {p for p in full if act[p[0]] or act[p[1]]}, frac
+    # a large triangle through the first sphere spans many grid cells: it pairs with the
+    # active faces it cuts though it is not active itself, and so does a clustered set
+    n = len(V2)
+    V4 = np.vstack([V2, [[-2.0, -2.0, 0.05], [2.0, -2.0, 0.05], [0.0, 2.5, 0.05]]])
+    F4 = np.vstack([F2, [[n, n + 1, n + 2]]]).astype(np.int32)
+    full = {tuple(p) for p in M.intersecting_pairs(V4, F4)}
+    big = len(F4) - 1
+    assert sum(big in p for p in full) > 10
+    near = np.linalg.norm(V4[F4].mean(1) - V4[F4[0]].mean(0), axis=1) < 0.6
+    for act in (near, rng.random(len(F4)) < 0.02):
+        act = act.copy()
+        act[big] = False
+        got = {tuple(p) for p in M.intersecting_pairs(V4, F4, active=act)}
+        want = {p for p in full if act[p[0]] or act[p[1]]}
+        assert got == want and any(big in p for p in want)
     with pytest.raises(M.MeshError, match="active has 3 entries"):
         M.intersecting_pairs(V2, F2, active=np.ones(3, bool))
 
