@@ -130,7 +130,13 @@ capture grow to hundreds over the frames that followed.
 
 Refresh: visibility C_v, contour generators and V_empty are recomputed every ``refresh_every``
 (5) iterations (rendering the mesh is the most expensive step), vertex normals at every
-iteration.
+iteration. Every 7 iterations instead (4 refreshes of a tracked frame's 25 instead of 5) gave
+worst-frame drifts of 0.93 and 0.83 % on kimono-full and 0.86 and 0.86 % on crossing-full
+(unjittered and ground-truth frame-0 meshes, against 0.89, 0.87, 0.82 and 0.88 % every 5; ad
+hoc at 3240068): within the spread, for about 0.25 s of a frame's 11 at 35,000 vertices, and
+not pursued over more starts. Testing for contacts every 13 iterations (twice a frame
+instead of three times) let kimono-full's minimum IoU fall to 0.946 from the ground-truth
+start.
 """
 from __future__ import annotations
 

@@ -108,7 +108,11 @@ class TrackerSettings:
     # worst of the ten, 0.93 against 0.95, with minimum IoU 0.957 or more either way; crossing
     # is worse on average by 0.07 % of the height, kimono better by 0.03 (BENCHMARKS.md's
     # sensitivity section at 0278cfe, with 25, reproduced these runs exactly). 20 iterations,
-    # unjittered: kimono-full 0.95, crossing-full 0.93. Before the flow start (the paper's
+    # unjittered: kimono-full 0.95, crossing-full 0.93. 22 against 25, the five starts in the
+    # same order (ad hoc at 3240068, after the speed-ups of docs/method.md): kimono-full 0.92,
+    # 0.99, 0.92, 0.90, 0.87 against 0.89, 0.94, 0.88, 0.92, 0.87; crossing-full 0.84, 0.94,
+    # 0.87, 0.92, 0.88 against 0.82, 0.88, 0.88, 0.83, 0.88: 0.99 % from one start leaves no
+    # margin, for 12 % of the deformation's work. Before the flow start (the paper's
     # loop, from the mesh of t) 40 were needed: on the small sample and kimono captures 40
     # tracked as well as 80 (the ablation row "80 iterations" in BENCHMARKS.md), and 28
     # or 20 raised crossing-full's worst-frame drift from 0.89 % to 1.26 % and 1.66 %
@@ -514,8 +518,8 @@ def first_frame_textures(rest, F, frame: Frame | None, settings: TrackerSettings
 def _frame_iou(V, F, frame: Frame, supersample: int, closed: bool = False) -> dict:
     """Silhouette IoU per camera. For a ``closed``, consistently oriented mesh the faces turned
     away from the camera are not rendered: a ray that meets such a surface crosses it as often
-    inwards as outwards, so every covered pixel is covered by a face turned towards the
-    camera, and the silhouette is the same for about half the faces."""
+    inwards as outwards, so a face turned towards the camera covers every pixel the mesh
+    covers, and about half the faces give the same silhouette."""
     ious = map_threads(lambda v: float(silhouette_iou(V, F, v.camera, v.mask, supersample,
                                                       cull_backfaces=closed)),
                        frame.views)
@@ -766,9 +770,9 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
                        photometric_every=settings.photometric_every)
     callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
     # warm start (see TrackerSettings.warm_start): the frame's deformation starts from the
-    # flow's prediction, through the integrator's fold and contact guards
-    # q^t is intersection-free when the frame before counted it so: then neither guard tests
-    # it again, and the warm start's result is intersection-free too (its guard's induction)
+    # flow's prediction, through the integrator's fold and contact guards. When the frame
+    # before counted q^t intersection-free, neither contact guard tests it again, and the warm
+    # start's result is intersection-free too (its guard's induction).
     known = np.zeros((0, 2), np.int64) if state.clean else None
     V_start, held = V_t, None
     if settings.warm_start == "flow" and flow is not None:
