@@ -726,7 +726,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
             if n_clusters:
                 flow = (flow[0], _cls.rigidify(flow[0], flow[1], labels))
                 k = _cls.stiffen_springs(springs0.k, springs0.pairs, labels, settings.stiffen)
-                springs = Springs(springs0.pairs, springs0.rest, k, springs0.is_flex)
+                springs = springs0.with_k(k)
             stages["classify"] = time.perf_counter() - ts
         return flow, springs, n_clusters, support_info
 

@@ -93,6 +93,7 @@ def test_smoothness_zero_at_rest_and_restoring(sphere3):
     # stiffer springs in a cluster: proportional force
     S2 = S.stiffened(np.ones(len(V), bool), 3.0)
     assert np.allclose(smoothness_force(V2, S2), 3 * f)
+    assert S2.incidence(len(V)) is S.incidence(len(V))       # built once for both
     # damping term
     vel = np.zeros_like(V); vel[5] = [1, 0, 0]
     assert np.allclose(smoothness_force(V, S, vel, 0.5)[5], [-0.5, 0, 0])

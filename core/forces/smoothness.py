@@ -51,22 +51,34 @@ class Springs:
         both = m[self.pairs[:, 0]] & m[self.pairs[:, 1]]
         k = self.k.copy()
         k[both] *= float(factor)
-        return Springs(self.pairs, self.rest, k, self.is_flex)
+        return self.with_k(k)
+
+    def with_k(self, k) -> "Springs":
+        """The same springs with constants ``k`` (k,). The copy shares :meth:`incidence`'s
+        matrices with this instance (they depend on the pairs only), so the tracker's
+        per-frame stiffened copies build them once."""
+        out = Springs(self.pairs, self.rest, np.asarray(k, np.float64), self.is_flex)
+        out._incidence = self._incidence_cache()
+        return out
+
+    def _incidence_cache(self) -> dict:
+        if not hasattr(self, "_incidence"):
+            self._incidence = {}
+        return self._incidence
 
     def incidence(self, n: int):
         """The (n, k) sparse matrix with +1 at ``(pairs[j, 0], j)`` and -1 at
         ``(pairs[j, 1], j)``: ``incidence(n) @ f`` sums spring forces ``f`` (k, 3) onto the
-        vertices. Built once per instance (the topology is fixed)."""
+        vertices. Built once per set of pairs (the topology is fixed)."""
         import scipy.sparse as sp
 
-        D = getattr(self, "_incidence", None)
-        if D is None or D.shape[0] != n:
+        cache = self._incidence_cache()
+        if n not in cache:
             P = np.asarray(self.pairs, np.int64)
             j = np.arange(len(P))
-            D = sp.csr_matrix((np.repeat([1.0, -1.0], len(P)), (P.T.ravel(), np.concatenate([j, j]))),
-                              shape=(n, len(P)))
-            self._incidence = D
-        return D
+            cache[n] = sp.csr_matrix((np.repeat([1.0, -1.0], len(P)), (P.T.ravel(), np.concatenate([j, j]))),
+                                     shape=(n, len(P)))
+        return cache[n]
 
 
 def springs_for_mesh(V, F, k_structural: float = 1.0, k_flex: float = 0.5, rest_V=None) -> Springs:
