@@ -154,7 +154,7 @@ from .forces.repulsive import repulsive_force, ring_neighbourhood
 from .forces.silhouette import silhouette_force
 from .forces.smoothness import Springs, scale_free_rest, smoothness_force, springs_for_mesh
 from .mesh import edges as mesh_edges
-from .mesh import face_normals, vertex_normals
+from .mesh import face_cross, face_normals, row_norms, vertex_normals
 from .threads import blas_threads, map_threads
 
 __all__ = ["DivergenceError", "IntegratorSettings", "MeshState", "ForceModel", "DeformResult",
@@ -367,8 +367,12 @@ class ForceModel:
     def _time(self, name, t0):
         self.timings.setdefault(name, []).append(time.perf_counter() - t0)
 
-    def refresh(self, V) -> MeshState:
-        """Recompute visibility, contour generators and V_empty at positions ``V``."""
+    def refresh(self, V, cross=None, normals=None) -> MeshState:
+        """Recompute visibility, contour generators and V_empty at positions ``V``.
+
+        ``cross`` and ``normals``: :func:`core.mesh.face_cross` and
+        :func:`core.mesh.vertex_normals` of ``V`` when the caller has them (the deformation
+        loop computes them once per iterate)."""
         from .visibility import contour_generators, face_planes, render_depths, visible_vertices
 
         t0 = time.perf_counter()
@@ -381,13 +385,15 @@ class ForceModel:
                 from .mesh import vertex_adjacency
                 self._adjacency = vertex_adjacency(self.F, len(V))
             kw["adjacency"] = self._adjacency
-        vis = visible_vertices(V, self.F, cams, depth_maps=depths, **kw)
+        if normals is None:
+            normals = vertex_normals(V, self.F, cross=cross)
+        vis = visible_vertices(V, self.F, cams, depth_maps=depths, normals=normals, **kw)
         contour = None
         if self.weights.beta:
             if self._topology is None:       # edge_faces of the fixed topology, once per model
                 from .mesh import edge_faces
                 self._topology = edge_faces(self.F)
-            planes = face_planes(V, self.F)
+            planes = face_planes(V, self.F, cross=cross)
             contour = np.stack(map_threads(
                 lambda cd: contour_generators(V, self.F, cd[0], depth=cd[1], radius=self.contour_radius,
                                               topology=self._topology, planes=planes),
@@ -395,12 +401,14 @@ class ForceModel:
         self._time("refresh", t0)
         return MeshState(vis, contour, ~vis.any(axis=1))
 
-    def forces(self, V, state: MeshState, velocity=None) -> tuple[dict, dict]:
+    def forces(self, V, state: MeshState, velocity=None, normals=None) -> tuple[dict, dict]:
         """Raw (unnormalised) forces at ``V``: ``({name: (n, 3)}, extras)`` where extras holds
-        ``E_e`` (n,) and ``repulsion_pairs`` when those forces are on."""
+        ``E_e`` (n,) and ``repulsion_pairs`` when those forces are on. ``normals``: the
+        vertex normals of ``V`` when the caller has them."""
         w = self.weights.as_dict()
         out, extra = {}, {}
-        normals = vertex_normals(V, self.F)
+        if normals is None:
+            normals = vertex_normals(V, self.F)
         if w["photometric"]:
             t0 = time.perf_counter()
             last = self._pe_last
@@ -473,21 +481,23 @@ class DeformResult:
 def _undo_folds(V, Vn, u, F, cos_max, passes, n0=None):
     """Undo the step of the vertices of faces whose normal turned by more than the fold angle.
 
-    ``n0``: the unit face normals at ``V`` when known. Returns ``(Vn, u, normals)`` with the
-    unit face normals of the returned ``Vn`` when a pass found no fold left (else None)."""
+    ``n0``: the unit face normals at ``V`` when known. Returns ``(Vn, u, normals, cross)``
+    with the unit face normals and :func:`core.mesh.face_cross` of the returned ``Vn`` when a
+    pass found no fold left (else None, None)."""
     if n0 is None:
         n0 = face_normals(V, F)
     for _ in range(max(1, int(passes))):
-        nn = face_normals(Vn, F)
+        cn = face_cross(Vn, F)
+        nn = face_normals(Vn, F, cross=cn)
         bad = np.einsum("ij,ij->i", nn, n0) < cos_max
         if not bad.any():
-            return Vn, u, nn
+            return Vn, u, nn, cn
         idx = np.unique(F[bad])
         Vn = Vn.copy()
         Vn[idx] = V[idx]
         u = u.copy()
         u[idx] = 0.0
-    return Vn, u, None
+    return Vn, u, None, None
 
 
 _HALVINGS = 4       # rounds of the contact guard that back off by halves before the old rule
@@ -641,7 +651,7 @@ def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None, sta
     Vn = target.copy()
     u = Vn - V
     if s.fold_angle < 180.0:
-        Vn, u, _ = _undo_folds(V, Vn, u, F, np.cos(np.radians(s.fold_angle)), s.fold_passes)
+        Vn, u, _, _ = _undo_folds(V, Vn, u, F, np.cos(np.radians(s.fold_angle)), s.fold_passes)
     if s.collision_every > 0:
         guard = _ContactGuard(V, F, s, start_pairs)
         Vn, u = guard(Vn, u)
@@ -710,15 +720,26 @@ def _deform(V, model, settings, force_hook, callback, start_pairs) -> DeformResu
     best_block = np.inf        # the plateau rule's lowest block mean so far
     window = int(s.plateau_window)
     fold_normals = None        # (positions, their unit face normals) from the fold guard
+    cross = None               # (positions, their face_cross) when known (from the fold guard)
+    # ForceModel's own refresh and forces take the iterate's geometry; a stand-in model or a
+    # subclass that overrides them gets the plain calls
+    own_model = (getattr(type(model), "refresh", None) is ForceModel.refresh
+                 and getattr(type(model), "forces", None) is ForceModel.forces)
     for it in range(int(s.max_iterations)):
         if it and s.collision_every > 0 and it % s.collision_every == 0:
             V, u = guard(V, u)
             if release:
                 released = guard.last_held.copy()
                 ever_released |= released
+        # the face cross products and vertex normals of this iterate, once for all its uses
+        geo = {}
+        if own_model:
+            if cross is None or cross[0] is not V:
+                cross = (V, face_cross(V, model.F))
+            geo = {"normals": vertex_normals(V, model.F, cross=cross[1])}
         if state is None or it % max(1, s.refresh_every) == 0:
-            state = model.refresh(V)
-        raw, extra = model.forces(V, state)
+            state = (model.refresh(V, cross=cross[1], **geo) if own_model else model.refresh(V))
+        raw, extra = model.forces(V, state, **geo)
         if release and released.any():
             for name in release:
                 if name in raw:
@@ -748,7 +769,7 @@ def _deform(V, model, settings, force_hook, callback, start_pairs) -> DeformResu
             Ft = force_hook(V, Ft, raw, state, extra)
             model._time("force_hook", t0)
         u = s.momentum * u + (s.step * e) * Ft
-        mag = np.linalg.norm(u, axis=1)
+        mag = row_norms(u)
         cap = s.max_step * e
         over = mag > cap
         u[over] *= (cap / mag[over])[:, None]
@@ -757,17 +778,22 @@ def _deform(V, model, settings, force_hook, callback, start_pairs) -> DeformResu
             # the face normals of V are those of the last iteration's result when nothing
             # (the contact guard, the energy rule) has moved it since
             n0 = fold_normals[1] if fold_normals is not None and fold_normals[0] is V else None
-            Vn, u, nn = _undo_folds(V, Vn, u, model.F, np.cos(np.radians(s.fold_angle)),
-                                    s.fold_passes, n0)
+            Vn, u, nn, cn = _undo_folds(V, Vn, u, model.F, np.cos(np.radians(s.fold_angle)),
+                                        s.fold_passes, n0)
             fold_normals = (Vn, nn) if nn is not None else None
+            cross = (Vn, cn) if cn is not None else None
         # divergence checks
         if not np.all(np.isfinite(Vn)):
             raise DivergenceError(it, "non-finite vertex positions", V)
-        Lmax = float(np.linalg.norm(Vn[E[:, 1]] - Vn[E[:, 0]], axis=1).max())
+        # (the largest squared length's root: the same number as the largest length, for
+        # one square root instead of one per edge)
+        d = Vn[E[:, 1]] - Vn[E[:, 0]]
+        Lmax = float(np.sqrt(np.add.reduce(d * d, axis=1).max()))
         if Lmax > s.divergence_stretch * L0max:
             raise DivergenceError(it, f"an edge stretched to {Lmax:.4g}, more than "
                                   f"{s.divergence_stretch} x the longest initial edge ({L0max:.4g})", V)
-        travel = float(np.linalg.norm(Vn - V_start, axis=1).max())
+        d = Vn - V_start
+        travel = float(np.sqrt(np.add.reduce(d * d, axis=1).max()))
         if travel > s.divergence_travel * diag:
             raise DivergenceError(it, f"a vertex travelled {travel:.4g}, more than "
                                   f"{s.divergence_travel} x the bounding-box diagonal ({diag:.4g})", V)

@@ -17,7 +17,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 __all__ = [
     "MeshError", "icosphere", "edges", "edge_faces", "vertex_adjacency", "ring_neighbourhood",
-    "face_normals", "face_areas", "vertex_normals", "edge_lengths", "is_watertight",
+    "face_cross", "row_norms", "face_normals", "face_areas", "vertex_normals", "edge_lengths", "is_watertight",
     "is_manifold", "euler_characteristic", "structural_springs", "flex_springs", "spring_lengths",
     "geodesic_distances", "self_intersections", "intersecting_pairs", "untangle",
     "remove_unreferenced",
@@ -271,12 +271,28 @@ def _face_cross(V, F):
     return np.cross(V[F[:, 1]] - a, V[F[:, 2]] - a)
 
 
-def face_normals(V, F) -> np.ndarray:
-    """Unit face normals (m, 3), right-hand rule; zero for degenerate faces."""
+def face_cross(V, F) -> np.ndarray:
+    """Unnormalised face normals (m, 3): ``(b - a) x (c - a)`` for each face ``(a, b, c)``,
+    twice the face's area long. :func:`face_normals` and :func:`vertex_normals` take it as
+    ``cross`` so that a loop that needs both computes it once per position."""
+    V = _as_V(V)
+    return _face_cross(V, _as_F(F, len(V)))
+
+
+def row_norms(x, keepdims=False):
+    """``np.linalg.norm(x, axis=1)`` bit for bit (the same ``sqrt(add.reduce(x * x))``),
+    without the copy its ``conj()`` makes of a real array."""
+    return np.sqrt(np.add.reduce(x * x, axis=1, keepdims=keepdims))
+
+
+def face_normals(V, F, cross=None) -> np.ndarray:
+    """Unit face normals (m, 3), right-hand rule; zero for degenerate faces.
+
+    ``cross``: :func:`face_cross` ``(V, F)`` when the caller has it."""
     V = _as_V(V)
     F = _as_F(F, len(V))
-    c = _face_cross(V, F)
-    norm = np.linalg.norm(c, axis=1, keepdims=True)
+    c = _face_cross(V, F) if cross is None else cross
+    norm = row_norms(c, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(norm > 0, c / norm, 0.0)
 
@@ -288,20 +304,20 @@ def face_areas(V, F) -> np.ndarray:
     return 0.5 * np.linalg.norm(_face_cross(V, F), axis=1)
 
 
-def vertex_normals(V, F) -> np.ndarray:
+def vertex_normals(V, F, cross=None) -> np.ndarray:
     """Area-weighted unit vertex normals (n, 3).
 
     Each vertex gets the sum of its faces' normals weighted by face area (the sum of the
     unnormalised cross products), normalised. Unreferenced vertices and vertices whose faces
-    cancel get a zero normal.
+    cancel get a zero normal. ``cross``: :func:`face_cross` ``(V, F)`` when the caller has it.
     """
     V = _as_V(V)
     F = _as_F(F, len(V))
-    c = _face_cross(V, F)
+    c = _face_cross(V, F) if cross is None else cross
     n = len(V)
     idx = F.ravel()
     N = np.stack([np.bincount(idx, weights=np.repeat(c[:, k], 3), minlength=n) for k in range(3)], 1)
-    norm = np.linalg.norm(N, axis=1, keepdims=True)
+    norm = row_norms(N, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(norm > 0, N / norm, 0.0)
 
@@ -519,10 +535,25 @@ def _min_duplicates(E, w, n):
 
 
 # -- self-intersections ----------------------------------------------------------------------
-def _pairs_in_cells(cell_ids, tri_ids, tags):
-    """All pairs of triangles listed in the same cell; inputs are flat (cell, triangle, tag)
-    entries. Returns the two triangles of every pair and the two entries' tags."""
-    order = np.argsort(cell_ids, kind="stable")
+def _stable_order(keys, n_keys=None):
+    """``np.argsort(keys, kind="stable")`` for integer ``keys`` in ``[0, n_keys)``.
+
+    With few possible keys (at most four per entry) it is a counting sort: scipy's COO to
+    CSR conversion, which keeps the entries of a row in their given order. The grid cells of
+    a full intersection test at 68k faces: 5 ms instead of 31 ms for 355k random keys
+    (ad hoc); else numpy's stable sort."""
+    m = len(keys)
+    if n_keys is None or n_keys > 4 * m + 1024 or m == 0:
+        return np.argsort(keys, kind="stable")
+    A = sp.coo_matrix((np.ones(m, np.int8), (keys, np.arange(m))), shape=(int(n_keys), m)).tocsr()
+    return A.indices.astype(np.int64, copy=False)
+
+
+def _home_pairs(cell_ids, tri_ids, tags, n_cells=None):
+    """The pairs of triangles listed in the same cell whose two entries' tags or to 7 (the
+    cell is the pair's home, see :func:`_face_cells`), in cell order. Inputs are flat (cell,
+    triangle, tag) entries; ``n_cells`` bounds the cell ids (for :func:`_stable_order`)."""
+    order = _stable_order(cell_ids, n_cells)
     cell_ids, tri_ids, tags = cell_ids[order], tri_ids[order], tags[order]
     bounds = np.flatnonzero(np.diff(cell_ids)) + 1
     start = np.concatenate([[0], bounds])
@@ -534,11 +565,14 @@ def _pairs_in_cells(cell_ids, tri_ids, tags):
     total = int(n_after.sum())
     if total == 0:
         e = np.zeros(0, dtype=np.int64)
-        return e, e, tags[:0], tags[:0]
+        return e, e
     first = np.repeat(pos, n_after)
     offs = np.arange(total) - np.repeat(np.cumsum(n_after) - n_after, n_after)
     second = first + 1 + offs
-    return tri_ids[first], tri_ids[second], tags[first], tags[second]
+    # the home test on the tags before the triangles are gathered (half the pairs go)
+    home = np.flatnonzero((tags[first] | tags[second]) == 7)
+    first, second = first[home], second[home]
+    return tri_ids[first], tri_ids[second]
 
 
 def _orient(a, b, c, d):
@@ -713,11 +747,10 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
         else:                                        # a sparse grid: look the cells up by sorting
             keep = np.isin(cell, cell[act[tri]])
         cell, tri, start = cell[keep], tri[keep], start[keep]
-    i, j, si, sj = _pairs_in_cells(cell, tri, start)
-    home = (si | sj) == 7
+    i, j = _home_pairs(cell, tri, start, int(np.prod(dims)))
     if active is not None:
-        home &= act[i] | act[j]
-    i, j = i[home], j[home]
+        keep = act[i] | act[j]
+        i, j = i[keep], j[keep]
     # exclude pairs that share a vertex (first: most pairs of a cell are neighbours, and this
     # test is cheaper than the boxes' below; at 68k faces the two took 50 ms in this order
     # against 80 ms in the other, with the same pairs left)

@@ -41,6 +41,7 @@ import numpy as np
 
 from .capture import Camera, project_points
 from .mesh import _as_F, _as_V, edge_faces, edges, vertex_adjacency
+from .threads import map_threads
 
 __all__ = ["render", "render_depth", "render_depths", "render_face_ids", "mesh_silhouette",
            "visible_vertices",
@@ -224,8 +225,6 @@ def render_depths(V, F, cameras: Sequence[Camera], scale: float = 1.0,
                   cull_backfaces: bool = False) -> list:
     """:func:`render_depth` for every camera, the cameras on a thread pool
     (:func:`core.threads.map_threads`), in camera order."""
-    from .threads import map_threads
-
     return map_threads(lambda c: render_depth(V, F, c, scale, cull_backfaces), list(cameras))
 
 
@@ -312,7 +311,8 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
     base_tol = tolerance * _mean_edge_length(V, F)
     if min_cos is not None and normals is None:
         normals = _vertex_normals(V, F)
-    for ci, cam in enumerate(cameras):
+    def one_camera(ci):
+        cam = cameras[ci]
         D = render_depth(V, F, cam, scale, cull_backfaces) if depth_maps is None else np.asarray(depth_maps[ci])
         _check_shape(cam, D.shape)
         h, w = D.shape
@@ -334,8 +334,12 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
             facing = cos >= min_cos
             ok &= facing
             occluded &= facing         # a back face is hidden by its own side, not occluded
-        out[idx[ok], ci] = True
-        hidden[idx[occluded], ci] = True
+        return idx[ok], idx[occluded]
+
+    # the cameras on the shared thread pool (each fills its own column)
+    for ci, (seen, occ) in enumerate(map_threads(one_camera, range(len(cameras)))):
+        out[seen, ci] = True
+        hidden[occ, ci] = True
     if int(erode) and n:
         A = vertex_adjacency(F, n) if adjacency is None else adjacency
         hid = hidden
@@ -345,13 +349,14 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
     return out
 
 
-def face_planes(V, F):
+def face_planes(V, F, cross=None):
     """Unnormalised face normals (m, 3) and offsets (m,): a face faces a point ``C`` when
-    ``normal . C > offset`` (``offset = normal . a``, ``a`` its first vertex)."""
+    ``normal . C > offset`` (``offset = normal . a``, ``a`` its first vertex). ``cross``:
+    :func:`core.mesh.face_cross` ``(V, F)`` (the normals) when the caller has it."""
     V = _as_V(V)
     F = _as_F(F, len(V))
     a = V[F[:, 0]]
-    fn = np.cross(V[F[:, 1]] - a, V[F[:, 2]] - a)
+    fn = np.cross(V[F[:, 1]] - a, V[F[:, 2]] - a) if cross is None else cross
     return fn, np.einsum("ij,ij->i", fn, a)
 
 

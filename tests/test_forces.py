@@ -57,6 +57,40 @@ def test_normalizer_robust_and_running():
     assert np.allclose(h[keep], g[keep] * 0.1)
 
 
+def test_normalizer_clips_exactly_the_vectors_longer_than_the_scale():
+    rng = np.random.default_rng(4)
+    for pct in (50.0, 95.0, 100.0):
+        f = rng.normal(size=(2000, 3)) * rng.lognormal(0, 1, (2000, 1))
+        f[:5] = 0.0
+        nz = ForceNormalizer(pct)
+        g = nz("x", f)
+        s = nz.scales["x"]
+        want = f / s
+        mag = np.sqrt((want * want).sum(1))
+        want[mag > 1] /= mag[mag > 1, None]
+        assert np.array_equal(g, want), pct
+        assert ((mag > 1).sum() == 0) if pct == 100 else ((mag > 1).sum() > 50)   # clipping exercised
+    assert np.array_equal(ForceNormalizer()("x", np.zeros((4, 3))), np.zeros((4, 3)))
+
+
+def test_rows_added_in_ranges_are_the_serial_sums():
+    from elastic_mesh_capture.core.forces.photometric import _add_rows
+    rng = np.random.default_rng(6)
+    n = 1001
+    terms = []
+    for _ in range(7):
+        idx = np.sort(rng.choice(n, rng.integers(1, n), replace=False))
+        terms.append((idx, (1.0, rng.normal(size=(len(idx), 4)).astype(np.float32), rng.normal(size=len(idx)))))
+    want = [np.zeros(n), np.zeros((n, 4)), np.zeros(n)]
+    for idx, vals in terms:
+        for t, x in zip(want, vals):
+            t[idx] += x
+    for parts in (1, 2, 5):
+        got = [np.zeros(n), np.zeros((n, 4)), np.zeros(n)]
+        _add_rows(got, terms, parts)
+        assert all(np.array_equal(a, b) for a, b in zip(got, want)), parts
+
+
 def test_view_contour_distance_labels(scene):
     m = np.zeros((40, 50), bool)
     m[10:30, 15:35] = True

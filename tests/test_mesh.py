@@ -257,3 +257,26 @@ def test_untangle_backs_off_all_the_way_when_halving_is_not_enough():
     assert st["pairs_after"] == 0 and M.self_intersections(U, F) == 0
     np.testing.assert_array_equal(U[0], V[0])
     assert st["rounds"] == 2
+
+
+def test_shared_geometry_helpers_match_the_plain_computations_bit_for_bit():
+    rng = np.random.default_rng(5)
+    V, F = M.icosphere(3)
+    V = V + rng.normal(0, 0.05, V.shape)
+    c = M.face_cross(V, F)
+    assert np.array_equal(c, np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]))
+    assert np.array_equal(M.row_norms(c), np.linalg.norm(c, axis=1))
+    assert np.array_equal(M.face_normals(V, F, cross=c), M.face_normals(V, F))
+    assert np.array_equal(M.vertex_normals(V, F, cross=c), M.vertex_normals(V, F))
+    want = c / np.linalg.norm(c, axis=1, keepdims=True)
+    assert np.array_equal(M.face_normals(V, F), want)
+
+
+def test_stable_order_is_numpys_stable_argsort():
+    rng = np.random.default_rng(2)
+    for n, k in ((0, 5), (1, 1), (1000, 50), (5000, 20000), (3000, 10 ** 9)):
+        keys = rng.integers(0, k, n)
+        got = M._stable_order(keys, k)
+        assert np.array_equal(got, np.argsort(keys, kind="stable")), (n, k)
+    keys = np.array([3, 1, 3, 0, 1, 3])
+    assert M._stable_order(keys, 4).tolist() == [3, 1, 4, 0, 2, 5]

@@ -285,9 +285,10 @@ class ForceNormalizer:
     def reset(self):
         self.scales.clear()
 
-    def scale_of(self, f) -> float:
-        """The robust largest magnitude of ``f`` (0 for a zero force)."""
-        mag = np.sqrt((np.asarray(f, np.float64) ** 2).sum(1))
+    def scale_of(self, f, magnitudes=None) -> float:
+        """The robust largest magnitude of ``f`` (0 for a zero force); ``magnitudes``: its
+        vectors' lengths when the caller has them."""
+        mag = _lengths(np.asarray(f, np.float64)) if magnitudes is None else magnitudes
         mag = mag[mag > 0]
         if mag.size == 0:
             return 0.0
@@ -295,16 +296,28 @@ class ForceNormalizer:
 
     def __call__(self, name: str, f) -> np.ndarray:
         f = np.asarray(f, dtype=np.float64)
-        m = self.scale_of(f)
+        mag = _lengths(f)
+        m = self.scale_of(f, mag)
         if np.isfinite(m):
             run = self.running and name not in self.fresh
             self.scales[name] = max(self.scales.get(name, 0.0), m) if run else m
-        g = normalize_max(f, self.scales.get(name, 0.0))
-        mag = np.sqrt((g * g).sum(1))
-        over = mag > 1.0
-        if over.any():
-            g[over] /= mag[over, None]
+        scale = self.scales.get(name, 0.0)
+        g = normalize_max(f, scale)
+        # Clip to length 1. Only a vector at least about as long as the scale can come out
+        # longer than 1 (the division's rounding is ~1e-16 relative), so only those are
+        # measured again: the same vectors clipped as when every one is.
+        near = np.flatnonzero(mag >= scale * (1.0 - 1e-9)) if scale > 0 else mag[:0]
+        if near.size:
+            gm = _lengths(g[near])
+            over = gm > 1.0
+            if over.any():
+                g[near[over]] /= gm[over, None]
         return g
+
+
+def _lengths(f):
+    """Lengths (n,) of the rows of ``f`` (n, 3): ``sqrt(sum(f * f, axis=1))``."""
+    return np.sqrt(np.add.reduce(f * f, axis=1))
 
 
 def total_force(forces: Mapping[str, np.ndarray], weights: ForceWeights | Mapping[str, float] | None = None,

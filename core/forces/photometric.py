@@ -498,6 +498,26 @@ def _contract(wv, p, dc, dr, r):
     return (np.stack([gx, gy], axis=1) - wp[:, None] * dr) / r[:, None]
 
 
+def _add_rows(targets, terms, parts: int = 2):
+    """``for idx, values in terms: target[idx] += value`` for each target and value, in the
+    order of ``terms`` (so the sums do not depend on the threads), with the rows split into
+    ``parts`` ranges summed on the shared thread pool. Each ``idx`` is sorted and unique (a
+    view's vertices); a value is an array with a row per index or a scalar."""
+    n = len(targets[0])
+    cuts = np.linspace(0, n, parts + 1).astype(np.int64)
+
+    def one_range(j):
+        lo, hi = cuts[j], cuts[j + 1]
+        for idx, values in terms:
+            a, b = np.searchsorted(idx, (lo, hi))
+            if b > a:
+                rows = idx[a:b]
+                for t, x in zip(targets, values):
+                    t[rows] += x if np.ndim(x) == 0 else x[a:b]
+
+    map_threads(one_range, range(parts))
+
+
 def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min_cos, reference):
     """E_e (n,) and grad E_e (n, 3) with image derivatives (see :func:`photometric_force`).
 
@@ -524,7 +544,7 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
                                                          normalize)
         if not ok.all():
             idx, p, dc, dr, r, J = idx[ok], p[ok], dc[ok], dr[ok], r[ok], J[ok]
-        return idx, p, dc, dr, r, J, p.astype(np.float64), np.einsum("ij,ij->i", p, p, dtype=np.float64)
+        return idx, p, dc, dr, r, J, np.einsum("ij,ij->i", p, p, dtype=np.float64)
 
     def one_gradient(kept_view):
         idx, p, dc, dr, r, J = kept_view[:6]
@@ -534,10 +554,7 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     # cameras in parallel (sampling, then each camera's gradient terms), summed in camera
     # order: the result does not depend on the threads
     kept = [k for k in map_threads(one_view, range(len(views))) if k is not None]
-    for idx, _, _, _, _, _, p64, pp in kept:
-        count[idx] += 1
-        S[idx] += p64
-        Q[idx] += pp
+    _add_rows([count, S, Q], [(k[0], (1.0, k[1], k[6])) for k in kept])
     E = TextureStats(count, S, Q).energy(reference)
     N, St = count, S
     if reference is not None:
@@ -545,8 +562,7 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     with np.errstate(invalid="ignore", divide="ignore"):
         pbar = (St / N[:, None]).astype(np.float32)
     grad = np.zeros((n, 3))
-    for idx, g in map_threads(one_gradient, kept):
-        grad[idx] += g
+    _add_rows([grad], [(idx, (g,)) for idx, g in map_threads(one_gradient, kept)])
     with np.errstate(invalid="ignore", divide="ignore"):
         grad *= (2.0 / N)[:, None]
     grad[~(N >= 2)] = 0.0
