@@ -401,15 +401,16 @@ def texture_significance(grad_min, E_e, T: float):
     return np.nan_to_num(r, nan=0.0) > float(T)
 
 
-def surface_graph(V, F) -> sp.csr_matrix:
+def surface_graph(V, F, edges_=None) -> sp.csr_matrix:
     """Symmetric sparse graph of the mesh edges weighted by their lengths (world units).
 
     Build it once per frame (the topology never changes; lengths change slowly) and pass it
     to :func:`propagate_forces`. Zero-length edges get a tiny positive weight (csgraph treats
-    explicit zeros as missing edges).
+    explicit zeros as missing edges). ``edges_``: :func:`core.mesh.edges` of ``F`` when the
+    caller keeps them.
     """
     V = _pts(V, "V")
-    E = edges(F).astype(np.int64)
+    E = (edges(F) if edges_ is None else np.asarray(edges_)).astype(np.int64)
     n = len(V)
     if E.size and E.max() >= n:
         raise ClassifyError(f"face indices must lie in [0, {n})")

@@ -150,10 +150,10 @@ from .forces import FORCE_NAMES, ForceNormalizer, ForceWeights, Frame, total_for
 from .forces import photometric as _pe
 from .forces.drift import FlowLines, drift_force
 from .forces.inertia import inertia_force, predict
-from .forces.repulsive import repulsive_force, ring_neighbourhood
+from .forces.repulsive import repulsive_force
 from .forces.silhouette import silhouette_force
 from .forces.smoothness import Springs, scale_free_rest, smoothness_force, springs_for_mesh
-from .mesh import edges as mesh_edges
+from .mesh import MeshTopology
 from .mesh import face_cross, face_normals, row_norms, vertex_normals
 from .threads import blas_threads, map_threads
 
@@ -275,6 +275,9 @@ class ForceModel:
     drift_normal : bool
         The dead zone takes only F_d's tangential part; its part along the vertex normal is
         kept whole (:func:`core.forces.drift.drift_force` with ``normals``).
+    topology : MeshTopology, optional
+        :class:`core.mesh.MeshTopology` of ``F`` (the tracker keeps one for the whole run);
+        made here when not given.
     inertia_rotations : (n, 3, 3), optional
         F_n's prediction turns each vertex's velocity by these rotations
         (:func:`core.forces.inertia.predict`).
@@ -296,14 +299,20 @@ class ForceModel:
                  contour_radius: float = 1.0, repulse_rings: int = 3,
                  scale_free_springs: bool = False, photometric_smoothing: int = 2,
                  drift_dead_zone: float = 0.0, drift_normal: bool = False,
-                 inertia_rotations=None, photometric_every: int = 1):
+                 inertia_rotations=None, photometric_every: int = 1,
+                 topology: MeshTopology | None = None):
         self.F = np.asarray(F, np.int32)
         rest_V = np.asarray(rest_V, np.float64)
         self.n = len(rest_V)
+        if topology is None:
+            topology = MeshTopology(self.F, self.n)
+        elif not topology.matches(self.F, self.n):
+            raise ValueError("the topology given is not that of F")
+        self.topology = topology
         self.frame = frame
         self.weights = weights or ForceWeights()
         self.springs = springs if springs is not None else springs_for_mesh(rest_V, self.F)
-        self.edges = mesh_edges(self.F)
+        self.edges = topology.edges()
         self.edge_length = float(np.linalg.norm(rest_V[self.edges[:, 1]] - rest_V[self.edges[:, 0]],
                                                 axis=1).mean())
         self.reference = reference
@@ -326,14 +335,10 @@ class ForceModel:
         self._pe_age = 0             # calls of forces() since then, that one included
         self.drift_dead_zone = float(drift_dead_zone) * self.edge_length
         self.drift_normal = bool(drift_normal)
-        self._ring_mean = None
         self.visibility_kw = dict(visibility or {})
         self.contour_radius = float(contour_radius)
         self.repulse_rings = int(repulse_rings)
         self.scale_free_springs = bool(scale_free_springs)
-        self._rings = None
-        self._topology = None
-        self._adjacency = None         # vertex_adjacency of F, for the eroded C_v (refresh)
         self.timings: dict[str, list] = {}
         w = self.weights.as_dict()
         if w["drift"] and flow is None:
@@ -352,16 +357,9 @@ class ForceModel:
         the size of the patches of neighbouring vertices, which is the scale the texture can
         resolve anyway. Measured in BENCHMARKS.md (ablation row "no F_e smoothing").
         """
-        if self._ring_mean is None:
-            import scipy.sparse as sp
-
-            from .mesh import vertex_adjacency
-
-            A = vertex_adjacency(self.F, self.n).astype(np.float64) + sp.identity(self.n, format="csr")
-            deg = np.asarray(A.sum(axis=1)).ravel()
-            self._ring_mean = sp.diags(1.0 / deg) @ A
+        mean = self.topology.ring_mean()
         for _ in range(passes):
-            f = self._ring_mean @ f
+            f = mean @ f
         return f
 
     def _time(self, name, t0):
@@ -381,22 +379,17 @@ class ForceModel:
         depths = render_depths(V, self.F, cams, scale, cull_backfaces=True)
         kw = {k: v for k, v in self.visibility_kw.items() if k != "scale"}
         if kw.get("erode"):
-            if self._adjacency is None:      # the fixed topology's, once per model
-                from .mesh import vertex_adjacency
-                self._adjacency = vertex_adjacency(self.F, len(V))
-            kw["adjacency"] = self._adjacency
+            kw["adjacency"] = self.topology.adjacency()
         if normals is None:
             normals = vertex_normals(V, self.F, cross=cross)
-        vis = visible_vertices(V, self.F, cams, depth_maps=depths, normals=normals, **kw)
+        vis = visible_vertices(V, self.F, cams, depth_maps=depths, normals=normals,
+                               edges_=self.edges, **kw)
         contour = None
         if self.weights.beta:
-            if self._topology is None:       # edge_faces of the fixed topology, once per model
-                from .mesh import edge_faces
-                self._topology = edge_faces(self.F)
             planes = face_planes(V, self.F, cross=cross)
             contour = np.stack(map_threads(
                 lambda cd: contour_generators(V, self.F, cd[0], depth=cd[1], radius=self.contour_radius,
-                                              topology=self._topology, planes=planes),
+                                              topology=self.topology.edge_faces(), planes=planes),
                 zip(cams, depths)), axis=1)
         self._time("refresh", t0)
         return MeshState(vis, contour, ~vis.any(axis=1))
@@ -450,10 +443,8 @@ class ForceModel:
             self._time("inertia", t0)
         if w["repulsive"]:
             t0 = time.perf_counter()
-            if self._rings is None:
-                self._rings = ring_neighbourhood(self.edges, self.n, self.repulse_rings)
             out["repulsive"], extra["repulsion_pairs"] = repulsive_force(
-                V, state.empty, self.edges, self._rings)
+                V, state.empty, self.edges, self.topology.rings(self.repulse_rings))
             self._time("repulsive", t0)
         return out, extra
 
@@ -486,9 +477,9 @@ def _undo_folds(V, Vn, u, F, cos_max, passes, n0=None):
     pass found no fold left (else None, None)."""
     if n0 is None:
         n0 = face_normals(V, F)
-    for _ in range(max(1, int(passes))):
-        cn = face_cross(Vn, F)
-        nn = face_normals(Vn, F, cross=cn)
+    cn = face_cross(Vn, F)
+    nn = face_normals(Vn, F, cross=cn)
+    for k in range(max(1, int(passes))):
         bad = np.einsum("ij,ij->i", nn, n0) < cos_max
         if not bad.any():
             return Vn, u, nn, cn
@@ -497,6 +488,16 @@ def _undo_folds(V, Vn, u, F, cos_max, passes, n0=None):
         Vn[idx] = V[idx]
         u = u.copy()
         u[idx] = 0.0
+        if k == max(1, int(passes)) - 1:
+            break                      # the last pass: returned unchecked
+        # only the faces of the vertices put back have changed: their cross products and
+        # normals are computed again, the others' kept (the same numbers as all of them anew)
+        back = np.zeros(len(V), bool)
+        back[idx] = True
+        f = np.flatnonzero(back[F[:, 0]] | back[F[:, 1]] | back[F[:, 2]])
+        cn, nn = cn.copy(), nn.copy()
+        cn[f] = face_cross(Vn, F[f])
+        nn[f] = face_normals(Vn, F[f], cross=cn[f])
     return Vn, u, None, None
 
 
@@ -506,8 +507,9 @@ _HALVINGS = 4       # rounds of the contact guard that back off by halves before
 class _ContactGuard:
     """The contact guard of the module docstring: keeps the mesh free of intersecting faces."""
 
-    def __init__(self, V, F, settings: IntegratorSettings, start_pairs=None):
-        from .mesh import intersecting_pairs, vertex_adjacency
+    def __init__(self, V, F, settings: IntegratorSettings, start_pairs=None,
+                 topology: MeshTopology | None = None):
+        from .mesh import intersecting_pairs
 
         self.F = F
         self.s = settings
@@ -530,7 +532,11 @@ class _ContactGuard:
         if len(start):
             self.stats["tolerated_pairs"] = int(len(start))
         self.clean = np.array(V, dtype=np.float64)
-        self._A = vertex_adjacency(F, len(V)).tocsr() if self.enabled else None
+        if self.enabled:
+            top = topology if topology is not None else MeshTopology(F, len(V))
+            self._A = top.adjacency()
+        else:
+            self._A = None
         self.stats["seconds"] += time.perf_counter() - t0
 
     def __call__(self, V, u):
@@ -624,7 +630,8 @@ def _pair_keys(P, m: int) -> np.ndarray:
     return P[:, 0] * np.int64(m) + P[:, 1]
 
 
-def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None, start_pairs=None):
+def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None, start_pairs=None,
+                 topology: MeshTopology | None = None):
     """Move an intersection-free mesh ``V`` to ``V_target`` under the integrator's guards.
 
     The fold guard and the contact guard of the module docstring treat the whole move as one
@@ -636,7 +643,8 @@ def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None, sta
 
     ``start_pairs`` ((p, 2) int, optional): the intersecting face pairs of ``V`` when the
     caller knows them (an empty array for a mesh a contact guard has just cleared), so that
-    ``V`` is not tested again.
+    ``V`` is not tested again. ``topology``: :class:`core.mesh.MeshTopology` of ``F`` when
+    the caller keeps one.
 
     Returns
     -------
@@ -653,7 +661,7 @@ def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None, sta
     if s.fold_angle < 180.0:
         Vn, u, _, _ = _undo_folds(V, Vn, u, F, np.cos(np.radians(s.fold_angle)), s.fold_passes)
     if s.collision_every > 0:
-        guard = _ContactGuard(V, F, s, start_pairs)
+        guard = _ContactGuard(V, F, s, start_pairs, topology)
         Vn, u = guard(Vn, u)
     held = int(np.count_nonzero(np.any(Vn != target, axis=1)))
     return Vn, held
@@ -711,7 +719,7 @@ def _deform(V, model, settings, force_hook, callback, start_pairs) -> DeformResu
     state = None
     quiet = 0
     result = DeformResult(V, 0, False)
-    guard = _ContactGuard(V, model.F, s, start_pairs)
+    guard = _ContactGuard(V, model.F, s, start_pairs, getattr(model, "topology", None))
     release = s.released_forces()
     released = np.zeros(len(V), bool)      # the vertices the guard's latest test held
     ever_released = released.copy()

@@ -16,7 +16,8 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 __all__ = [
-    "MeshError", "icosphere", "edges", "edge_faces", "vertex_adjacency", "ring_neighbourhood",
+    "MeshError", "MeshTopology", "icosphere", "edges", "edge_faces", "vertex_adjacency",
+    "ring_neighbourhood",
     "face_cross", "row_norms", "face_normals", "face_areas", "vertex_normals", "edge_lengths", "is_watertight",
     "is_manifold", "euler_characteristic", "structural_springs", "flex_springs", "spring_lengths",
     "geodesic_distances", "self_intersections", "intersecting_pairs", "untangle",
@@ -263,6 +264,72 @@ def spring_lengths(V, springs) -> np.ndarray:
 def edge_lengths(V, F) -> np.ndarray:
     """Lengths (k,) of the edges of :func:`edges` ``(F)``."""
     return spring_lengths(V, edges(F))
+
+
+class MeshTopology:
+    """What depends only on the faces of a mesh whose topology does not change (the tracker's
+    one mesh), computed on first use and kept: its edges, vertex adjacency, edge-face
+    incidence, ring neighbourhoods and 1-ring mean.
+
+    The tracker makes one per run and every frame's force model and contact guard read from
+    it, instead of building each again every frame (at 68k faces about 0.4 s a frame).
+    The arrays and matrices it returns are shared: read them, do not modify them.
+
+    Parameters
+    ----------
+    F : (m, 3) int array
+        Faces (copied).
+    n : int
+        Number of vertices.
+
+    Examples
+    --------
+    >>> V, F = icosphere(1)
+    >>> top = MeshTopology(F, len(V))
+    >>> top.edges() is top.edges(), len(top.edges())
+    (True, 120)
+    """
+
+    def __init__(self, F, n: int):
+        self.F = np.array(_as_F(F, n), dtype=np.int32)
+        self.F.setflags(write=False)
+        self.n = int(n)
+        self._kept = {}
+
+    def _get(self, key, make):
+        if key not in self._kept:
+            self._kept[key] = make()
+        return self._kept[key]
+
+    def matches(self, F, n: int) -> bool:
+        """Whether this describes faces ``F`` on ``n`` vertices."""
+        F = np.asarray(F)
+        return int(n) == self.n and F.shape == self.F.shape and bool(np.array_equal(F, self.F))
+
+    def edges(self) -> np.ndarray:
+        """:func:`edges` of the faces."""
+        return self._get("edges", lambda: edges(self.F))
+
+    def adjacency(self) -> sp.csr_matrix:
+        """:func:`vertex_adjacency` of the faces (int8 csr)."""
+        return self._get("adjacency", lambda: vertex_adjacency(self.F, self.n))
+
+    def edge_faces(self):
+        """:func:`edge_faces` of the faces."""
+        return self._get("edge_faces", lambda: edge_faces(self.F))
+
+    def rings(self, rings: int) -> sp.csr_matrix:
+        """:func:`ring_neighbourhood` of the edges, ``rings`` hops."""
+        return self._get(("rings", int(rings)), lambda: ring_neighbourhood(self.edges(), self.n, rings))
+
+    def ring_mean(self) -> sp.csr_matrix:
+        """The row-stochastic mean over each vertex's closed 1-ring (itself and its
+        neighbours, equal weights), float64 csr."""
+        def make():
+            A = self.adjacency().astype(np.float64) + sp.identity(self.n, format="csr")
+            deg = np.asarray(A.sum(axis=1)).ravel()
+            return sp.diags(1.0 / deg) @ A
+        return self._get("ring_mean", make)
 
 
 # -- geometry --------------------------------------------------------------------------------

@@ -60,8 +60,7 @@ from .forces import photometric as _pe
 from .forces.inertia import local_rotations
 from .forces.smoothness import Springs, springs_for_mesh
 from .initial_mesh import fit_template, initial_mesh
-from .mesh import edges as mesh_edges
-from .mesh import is_manifold, ring_neighbourhood, vertex_normals
+from .mesh import MeshTopology, is_manifold, vertex_normals
 from .metrics import self_intersection_count, silhouette_iou
 from .motion_flow import hull_support, motion_flow
 from .visibility import render_depths, visible_vertices
@@ -465,6 +464,13 @@ class _State:
     anchor: "_FirstFrameTextures | None" = None   # see TrackerSettings.anchor_weight
     clean: bool = False        # q^t is known to have no intersecting face pairs (tested)
     closed: bool | None = None  # F closed and consistently oriented (is_closed(), once a run)
+    topology: MeshTopology | None = None   # of F, made on first use and kept for the run
+
+    def mesh_topology(self) -> MeshTopology:
+        """The :class:`core.mesh.MeshTopology` of ``F``, made once and passed on by :meth:`after`."""
+        if self.topology is None:
+            self.topology = MeshTopology(self.F, len(self.V))
+        return self.topology
 
     def is_closed(self) -> bool:
         """Whether ``F`` is a closed, consistently oriented mesh (:func:`core.mesh.is_manifold`),
@@ -477,7 +483,7 @@ class _State:
         """The state for the next frame: ``res``, tracked onto ``frame``, becomes q^t."""
         return _State(self.F, self.rest, res.V, self.V, frame, res.frame, res.flow_hull,
                       self.anchor, clean=res.diagnostics.get("self_intersections") == 0,
-                      closed=self.closed)
+                      closed=self.closed, topology=self.topology)
 
 
 class _FirstFrameTextures:
@@ -627,16 +633,18 @@ def _gradient_strength(V, views, visible) -> np.ndarray:
     return G
 
 
-def _visibility(V, F, frame: Frame, scale: float, erode: int = 0) -> np.ndarray:
+def _visibility(V, F, frame: Frame, scale: float, erode: int = 0,
+                topology: MeshTopology | None = None) -> np.ndarray:
     depths = render_depths(V, F, frame.cameras, scale, cull_backfaces=True)
-    return visible_vertices(V, F, frame.cameras, depth_maps=depths, erode=erode)
+    kw = {} if topology is None else {"adjacency": topology.adjacency(), "edges_": topology.edges()}
+    return visible_vertices(V, F, frame.cameras, depth_maps=depths, erode=erode, **kw)
 
 
 class _TextureLeader:
     """Step 4.2: Eq. (13) significance and Eq. (14) propagation, as a deform() force hook."""
 
     def __init__(self, F, V_t, frame_t: Frame, vis_t, frame_t1: Frame, settings: TrackerSettings,
-                 edge_length: float):
+                 edge_length: float, edges_=None):
         self.F = F
         self._views = frame_t1.views
         self.settings = settings
@@ -644,7 +652,7 @@ class _TextureLeader:
         self.radius = settings.propagation_radius * edge_length
         self.G_t = _gradient_strength(V_t, frame_t.views, vis_t)
         self.vis_t = vis_t
-        self.graph = _cls.surface_graph(V_t, F)
+        self.graph = _cls.surface_graph(V_t, F, edges_)
         self._state_id = None
         self.significant = np.zeros(len(V_t), bool)
         self._plan = None
@@ -693,7 +701,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
         w = dataclasses.replace(w, epsilon=0.0)
     stages = {}
     V_t = state.V
-    edges = mesh_edges(F)
+    topology = state.mesh_topology()
+    edges = topology.edges()
     e = float(np.linalg.norm(V_t[edges[:, 1]] - V_t[edges[:, 0]], axis=1).mean())
 
     def motion():
@@ -736,11 +745,11 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
         reference, leader = None, None
         if w.alpha and state.frame is not None:
             vis_t = _visibility(V_t, F, state.frame, settings.visibility_scale,
-                                settings.visibility_erode)
+                                settings.visibility_erode, topology)
             reference = _pe.reference_textures(V_t, vertex_normals(V_t, F), state.frame.views,
                                                vis_t, e)
             if settings.texture_propagation:
-                leader = _TextureLeader(F, V_t, state.frame, vis_t, frame, settings, e)
+                leader = _TextureLeader(F, V_t, state.frame, vis_t, frame, settings, e, edges)
         if w.alpha and state.anchor is not None:      # without t's (a resume that lost it) alone
             first = state.anchor(e)
             reference = first if reference is None else reference.combined(first)
@@ -756,7 +765,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
         # F_n's prediction turns each velocity with the surface (TrackerSettings.inertia_rotation)
         ts = time.perf_counter()
         rotations = local_rotations(V_t, state.V_prev,
-                                    ring_neighbourhood(mesh_edges(F), len(V_t), settings.inertia_rings))
+                                    topology.rings(settings.inertia_rings))
         stages["inertia_rotations"] = time.perf_counter() - ts
     # 4. deform
     model = ForceModel(F, V_t, frame, w, springs=springs, reference=reference, flow=flow,
@@ -767,7 +776,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
                        photometric_smoothing=settings.photometric_smoothing,
                        drift_dead_zone=settings.drift_dead_zone,
                        drift_normal=settings.drift_normal, inertia_rotations=rotations,
-                       photometric_every=settings.photometric_every)
+                       photometric_every=settings.photometric_every, topology=topology)
     callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
     # warm start (see TrackerSettings.warm_start): the frame's deformation starts from the
     # flow's prediction, through the integrator's fold and contact guards. When the frame
@@ -778,7 +787,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     if settings.warm_start == "flow" and flow is not None:
         ts = time.perf_counter()
         V_start, held = guarded_move(V_t, V_t + (flow[1] - flow[0]), F, settings.integrator,
-                                     start_pairs=known)
+                                     start_pairs=known, topology=topology)
         stages["warm_start"] = time.perf_counter() - ts
     res = deform(V_start, model, settings.integrator, force_hook=leader, callback=callback,
                  start_pairs=known)

@@ -238,8 +238,8 @@ def mesh_silhouette(V, F, camera: Camera, scale: float = 1.0, cull_backfaces: bo
     return np.isfinite(render_depth(V, F, camera, scale, cull_backfaces))
 
 
-def _mean_edge_length(V, F):
-    E = edges(F)
+def _mean_edge_length(V, F, E=None):
+    E = edges(F) if E is None else E
     return float(np.linalg.norm(V[E[:, 1]] - V[E[:, 0]], axis=1).mean()) if len(E) else 0.0
 
 
@@ -250,7 +250,8 @@ def _vertex_normals(V, F):
 
 def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance: float = 1.0,
                      scale: float = 1.0, min_cos: float | None = 0.0, normals=None,
-                     cull_backfaces: bool = False, erode: int = 0, adjacency=None) -> np.ndarray:
+                     cull_backfaces: bool = False, erode: int = 0, adjacency=None,
+                     edges_=None) -> np.ndarray:
     """Which cameras see each vertex: the sets C_v as an (n, n_cams) boolean matrix.
 
     Vertex ``v`` is visible in camera ``c`` when
@@ -293,6 +294,8 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
     adjacency : (n, n) sparse matrix, optional
         :func:`core.mesh.vertex_adjacency` of ``F``, for ``erode`` (pass it when the topology
         is fixed and the test repeats; built here otherwise).
+    edges_ : (k, 2) int array, optional
+        :func:`core.mesh.edges` of ``F`` (for the mean edge length), likewise.
 
     Returns
     -------
@@ -308,7 +311,7 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
     n = len(V)
     out = np.zeros((n, len(cameras)), dtype=bool)
     hidden = np.zeros((n, len(cameras)), dtype=bool)
-    base_tol = tolerance * _mean_edge_length(V, F)
+    base_tol = tolerance * _mean_edge_length(V, F, edges_)
     if min_cos is not None and normals is None:
         normals = _vertex_normals(V, F)
     def one_camera(ci):

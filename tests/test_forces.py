@@ -577,3 +577,15 @@ def test_projection_jacobian_matches_finite_differences_of_the_projection(dist):
         d = np.zeros(3); d[j] = h
         num = (cam.project(X + d) - cam.project(X - d)) / (2 * h)
         np.testing.assert_allclose(J[:, :, j], num, rtol=1e-5, atol=1e-3)
+
+
+def test_force_model_refuses_the_topology_of_other_faces(scene):
+    from elastic_mesh_capture.core.deform import ForceModel
+    from elastic_mesh_capture.core.forces import ForceWeights
+    from elastic_mesh_capture.core import mesh as M
+    V, F = M.icosphere(2)
+    other = M.MeshTopology(F[::-1], len(V))
+    with pytest.raises(ValueError, match="not that of F"):
+        ForceModel(F, V, scene, ForceWeights.intra_frame(), topology=other)
+    model = ForceModel(F, V, scene, ForceWeights.intra_frame(), topology=M.MeshTopology(F, len(V)))
+    assert np.array_equal(model.edges, M.edges(F))

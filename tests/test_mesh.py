@@ -280,3 +280,18 @@ def test_stable_order_is_numpys_stable_argsort():
         assert np.array_equal(got, np.argsort(keys, kind="stable")), (n, k)
     keys = np.array([3, 1, 3, 0, 1, 3])
     assert M._stable_order(keys, 4).tolist() == [3, 1, 4, 0, 2, 5]
+
+
+def test_mesh_topology_keeps_what_the_functions_compute():
+    V, F = M.icosphere(2)
+    top = M.MeshTopology(F, len(V))
+    assert np.array_equal(top.edges(), M.edges(F)) and top.edges() is top.edges()
+    assert (top.adjacency() != M.vertex_adjacency(F, len(V))).nnz == 0
+    assert (top.rings(2) != M.ring_neighbourhood(M.edges(F), len(V), 2)).nnz == 0
+    assert all(np.array_equal(a, b) for a, b in zip(top.edge_faces(), M.edge_faces(F)))
+    R = top.ring_mean()
+    assert np.allclose(np.asarray(R.sum(axis=1)).ravel(), 1.0) and R[0, 0] == pytest.approx(1 / 6)
+    assert top.matches(F, len(V)) and not top.matches(F[::-1], len(V)) and not top.matches(F, len(V) + 1)
+    with pytest.raises(ValueError):
+        top.F[0, 0] = 1                      # shared, read-only
+
