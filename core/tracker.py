@@ -622,14 +622,18 @@ def _gradient_strength(V, views, visible) -> np.ndarray:
     """||grad p_{v,c}|| (n, c): the image-gradient magnitude at each vertex's projection."""
     n = len(V)
     G = np.zeros((n, len(views)))
-    for j, view in enumerate(views):
+
+    def one_view(j):        # (on the thread pool: each view fills its own column)
+        view = views[j]
         idx = np.nonzero(visible[:, j])[0]
         if idx.size == 0:
-            continue
+            return
         uv = view.camera.project(V[idx])
         u = np.clip(np.rint(uv[:, 0]), 0, view.camera.width - 1).astype(np.intp)
         v = np.clip(np.rint(uv[:, 1]), 0, view.camera.height - 1).astype(np.intp)
         G[idx, j] = view.gradient[v, u]
+
+    map_threads(one_view, range(len(views)))
     return G
 
 
@@ -1020,7 +1024,23 @@ def _prepare(observe, number: int, settings: TrackerSettings):
     t0 = time.perf_counter()
     frame = observe(number)
     hull = flow_hull(frame, settings) if settings.weights.delta else None
+    _prepare_views(frame, settings)
     return frame, hull, time.perf_counter() - t0
+
+
+def _prepare_views(frame: Frame, settings: TrackerSettings) -> None:
+    """Build the per-view images that the frame's deformation reads (each cached on its
+    :class:`core.forces.View` on first use): F_e's RGB derivatives, Eq. (13)'s gradient
+    magnitudes, F_s's contour distances. Done here, on the read-ahead thread, they are off
+    the deformation's path (the same images as built on first use)."""
+    w = settings.weights
+    for view in frame.views:
+        if w.alpha:
+            _pe.prepare_view(view)
+            if settings.texture_propagation:
+                view.gradient
+        if w.beta:
+            view.contour_lookup
 
 
 def _digest(*arrays) -> str:

@@ -334,3 +334,19 @@ def test_contact_options_reach_the_frame(capture, monkeypatch):
     assert erodes.count(("model", 1)) == 2
     with pytest.raises(ValueError, match="visibility_erode=-1"):
         tracker.TrackerSettings(visibility_erode=-1)
+
+
+def test_the_read_ahead_builds_the_images_the_deformation_reads(capture):
+    """_prepare (the read-ahead) leaves each view with F_e's derivative image, Eq. (13)'s
+    gradient and F_s's contour lookup cached, and only those the weights use."""
+    from elastic_mesh_capture.core.forces import ForceWeights
+
+    loader = FrameLoader(capture)
+    frame, _, secs = tracker._prepare(loader.frame, 1, _settings())
+    assert secs > 0
+    for view in frame.views:
+        assert {"photometric_rgb_derivatives", "gradient", "contour"} <= set(view._cache)
+    frame, _, _ = tracker._prepare(loader.frame, 2, _settings(weights=ForceWeights(0, 0.15, 0.15, 0.2, 0.1, 0.2)))
+    for view in frame.views:
+        assert "photometric_rgb_derivatives" not in view._cache and "gradient" not in view._cache
+        assert "contour" in view._cache

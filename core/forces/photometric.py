@@ -97,7 +97,7 @@ from ..threads import map_threads, worker_count
 from . import ForceInputError, View
 
 __all__ = ["TextureStats", "tangent_frames", "patch_offsets", "sample_patches",
-           "reference_textures", "photometric_energy", "photometric_force"]
+           "reference_textures", "photometric_energy", "photometric_force", "prepare_view"]
 
 _EPS = 0.02
 #: A (vertex, camera) texture whose RMS contrast (per channel, values in [0, 1]) is below this
@@ -369,6 +369,13 @@ def _rgb_derivatives(view: View):
         out[..., 6:9] = gy[sl]
         return out, (x0, y0)
     return view._cached("photometric_rgb_derivatives", f)
+
+
+def prepare_view(view: View) -> None:
+    """Build and cache on ``view`` the image the analytic gradient samples (its RGB and their
+    derivatives over the silhouette's box), ahead of the first force evaluation: the tracker
+    does it while reading a frame ahead, beside the frame before it."""
+    _rgb_derivatives(view)
 
 
 def projection_jacobian(camera, X):

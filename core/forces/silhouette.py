@@ -108,10 +108,12 @@ def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
     F = np.zeros_like(V)
     # the views' contour distance transforms (cached on first use) built on the thread pool
     map_threads(lambda v: v.contour_lookup, [views[c] for c in np.flatnonzero(act.any(0))])
-    for c, view in enumerate(views):
+    def one_view(c):
         idx = np.flatnonzero(act[:, c])
-        if len(idx) == 0:
-            continue
-        _, d = silhouette_offsets(V, view, idx, tolerance)
-        F[idx] += np.einsum("ij,ij->i", N[idx], d)[:, None] * N[idx]
+        _, d = silhouette_offsets(V, views[c], idx, tolerance)
+        return idx, np.einsum("ij,ij->i", N[idx], d)[:, None] * N[idx]
+
+    # the views' offsets on the thread pool, summed here in view order (the same sums)
+    for idx, f in map_threads(one_view, [c for c in range(len(views)) if act[:, c].any()]):
+        F[idx] += f
     return F
