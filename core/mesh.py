@@ -15,6 +15,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
+from .threads import map_threads, worker_count
+
 __all__ = [
     "MeshError", "MeshTopology", "icosphere", "edges", "edge_faces", "vertex_adjacency",
     "ring_neighbourhood",
@@ -616,12 +618,10 @@ def _stable_order(keys, n_keys=None):
     return A.indices.astype(np.int64, copy=False)
 
 
-def _home_pairs(cell_ids, tri_ids, tags, n_cells=None):
+def _home_pairs(cell_ids, tri_ids, tags):
     """The pairs of triangles listed in the same cell whose two entries' tags or to 7 (the
     cell is the pair's home, see :func:`_face_cells`), in cell order. Inputs are flat (cell,
-    triangle, tag) entries; ``n_cells`` bounds the cell ids (for :func:`_stable_order`)."""
-    order = _stable_order(cell_ids, n_cells)
-    cell_ids, tri_ids, tags = cell_ids[order], tri_ids[order], tags[order]
+    triangle, tag) entries sorted by cell (:func:`_stable_order`)."""
     bounds = np.flatnonzero(np.diff(cell_ids)) + 1
     start = np.concatenate([[0], bounds])
     stop = np.concatenate([bounds, [len(cell_ids)]])
@@ -801,7 +801,7 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
         if len(act) != len(F):
             raise MeshError(f"active has {len(act)} entries for {len(F)} faces")
         faces = _faces_sharing_cells(act, ilo, ihi, dims)
-    cell, tri, start = _face_cells(ilo, ihi, dims, faces)
+    cell, tri, start = _grid_entries(ilo, ihi, dims, faces)
     if active is not None:
         # only the cells an active face covers can hold a pair to test: the others' entries
         # are dropped before pairing (the grid is the full test's, so the pairs found are
@@ -814,30 +814,68 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
         else:                                        # a sparse grid: look the cells up by sorting
             keep = np.isin(cell, cell[act[tri]])
         cell, tri, start = cell[keep], tri[keep], start[keep]
-    i, j = _home_pairs(cell, tri, start, int(np.prod(dims)))
-    if active is not None:
-        keep = act[i] | act[j]
-        i, j = i[keep], j[keep]
-    # exclude pairs that share a vertex (first: most pairs of a cell are neighbours, and this
-    # test is cheaper than the boxes' below; at 68k faces the two took 50 ms in this order
-    # against 80 ms in the other, with the same pairs left)
-    Fi, Fj = F[i], F[j]
-    share = np.zeros(len(i), dtype=bool)
-    for a in range(3):
-        for b in range(3):
-            share |= Fi[:, a] == Fj[:, b]
-    i, j = i[~share], j[~share]
-    # then drop pairs whose boxes do not overlap in world units
-    ok = np.maximum(lo[i], lo[j]) <= np.minimum(hi[i], hi[j])
-    overlap = ok[:, 0] & ok[:, 1] & ok[:, 2]
-    i, j = i[overlap], j[overlap]
-    out = []
-    for s in range(0, len(i), chunk):
-        ii, jj = i[s:s + chunk], j[s:s + chunk]
-        h = _tri_tri_intersect(T[ii], T[jj])
-        out.append(np.stack([ii[h], jj[h]], axis=1))
-    P = np.concatenate(out) if out else np.zeros((0, 2), dtype=np.int64)
+    order = _stable_order(cell, int(np.prod(dims)))
+    cell, tri, start = cell[order], tri[order], start[order]
+
+    def one_block(b):
+        """The intersecting pairs homed in the cells of entries ``b[0]:b[1]``."""
+        i, j = _home_pairs(cell[b[0]:b[1]], tri[b[0]:b[1]], start[b[0]:b[1]])
+        if act is not None:
+            keep = act[i] | act[j]
+            i, j = i[keep], j[keep]
+        # exclude pairs that share a vertex (first: most pairs of a cell are neighbours, and
+        # this test is cheaper than the boxes' below; at 68k faces the two took 50 ms in this
+        # order against 80 ms in the other, with the same pairs left)
+        Fi, Fj = F[i], F[j]
+        share = np.zeros(len(i), dtype=bool)
+        for a in range(3):
+            for c in range(3):
+                share |= Fi[:, a] == Fj[:, c]
+        i, j = i[~share], j[~share]
+        # then drop pairs whose boxes do not overlap in world units
+        ok = np.maximum(lo[i], lo[j]) <= np.minimum(hi[i], hi[j])
+        overlap = ok[:, 0] & ok[:, 1] & ok[:, 2]
+        i, j = i[overlap], j[overlap]
+        out = [np.zeros((0, 2), dtype=np.int64)]
+        for s in range(0, len(i), chunk):
+            ii, jj = i[s:s + chunk], j[s:s + chunk]
+            h = _tri_tri_intersect(T[ii], T[jj])
+            out.append(np.stack([ii[h], jj[h]], axis=1))
+        return np.concatenate(out)
+
+    # blocks of whole cells on the thread pool, concatenated in cell order: the same pairs in
+    # the same order as one block
+    P = np.concatenate(map_threads(one_block, _cell_blocks(cell, _parts(len(cell)))))
     return np.sort(P, axis=1).astype(np.int64)
+
+
+#: grid entries per thread below which an intersection test stays on one thread
+_MIN_ENTRIES = 50_000
+
+
+def _parts(n_entries: int) -> int:
+    return max(1, min(worker_count(), n_entries // _MIN_ENTRIES))
+
+
+def _grid_entries(ilo, ihi, dims, faces=None):
+    """:func:`_face_cells` of ``faces`` (all when None), the faces split into ranges on the
+    thread pool and the entries concatenated in face order (the same arrays)."""
+    f = np.arange(len(ilo)) if faces is None else np.asarray(faces, np.int64)
+    parts = _parts(4 * len(f))
+    cuts = np.linspace(0, len(f), parts + 1).astype(np.int64)
+    res = map_threads(lambda k: _face_cells(ilo, ihi, dims, f[cuts[k]:cuts[k + 1]]), range(parts))
+    return tuple(np.concatenate([r[q] for r in res]) for q in range(3))
+
+
+def _cell_blocks(cell_sorted, parts: int) -> list:
+    """``parts`` ranges ``(a, b)`` of the cell-sorted entries, cut only between cells."""
+    n = len(cell_sorted)
+    cuts = [0]
+    for k in range(1, parts):
+        c = int(np.searchsorted(cell_sorted, cell_sorted[min(n - 1, k * n // parts)], side="left"))
+        cuts.append(max(cuts[-1], c))
+    cuts.append(n)
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
 
 
 def self_intersections(V, F, **kwargs) -> int:

@@ -295,3 +295,22 @@ def test_mesh_topology_keeps_what_the_functions_compute():
     with pytest.raises(ValueError):
         top.F[0, 0] = 1                      # shared, read-only
 
+
+
+def test_intersecting_pairs_in_blocks_on_threads_are_the_one_block_result(monkeypatch):
+    V, F = M.icosphere(3)
+    rng = np.random.default_rng(8)
+    V2 = np.vstack([V, V * 0.9 + [1.2, 0.1, 0.0], V * 1.1 + [0.3, 1.4, 0.2]]) + rng.normal(0, 0.01, (3 * len(V), 3))
+    F2 = np.vstack([F, F + len(V), F + 2 * len(V)]).astype(np.int32)
+    act = rng.random(len(F2)) < 0.2
+    monkeypatch.setenv("EMC_THREADS", "1")
+    one = [M.intersecting_pairs(V2, F2), M.intersecting_pairs(V2, F2, active=act)]
+    monkeypatch.setenv("EMC_THREADS", "3")
+    monkeypatch.setattr(M, "_MIN_ENTRIES", 100)
+    assert M._parts(10_000) == 3
+    cells = np.sort(rng.integers(0, 50, 1000))
+    blocks = M._cell_blocks(cells, 3)
+    assert blocks[0][0] == 0 and blocks[-1][1] == 1000 and len(blocks) == 3
+    assert all(a[1] == b[0] and cells[b[0] - 1] != cells[b[0]] for a, b in zip(blocks, blocks[1:]))
+    many = [M.intersecting_pairs(V2, F2), M.intersecting_pairs(V2, F2, active=act)]
+    assert len(one[0]) > 50 and all(np.array_equal(a, b) for a, b in zip(one, many))
