@@ -97,7 +97,10 @@ def main(argv=None) -> int:
     m = bench.machine_info()
     print(f"machine: {m['hostname']} ({m['cpu']}, {m['cores']} logical cores), load average "
           f"{m['load_average']}, {m['date']}")
-    out = {"commit": args.commit, "frames": [int(f) for f in frames], "machine": m, "runs": {}}
+    # "commit" is the other version; "working_tree" this one (its HEAD, "+dirty core" when
+    # core/ has uncommitted changes)
+    out = {"commit": args.commit, "working_tree": bench._COMMIT,
+           "frames": [int(f) for f in frames], "machine": m, "runs": {}}
     with tempfile.TemporaryDirectory() as tmp:
         tree = Path(tmp) / "other"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-f", str(tree),
