@@ -469,6 +469,12 @@ class DeformResult:
     best_iteration: int | None = None                     # the iterate returned (energy rule)
 
 
+def _longest_row(d) -> float:
+    """``row_norms(d).max()``: the root of the largest squared length, the same number for
+    one square root instead of one per row."""
+    return float(np.sqrt(np.add.reduce(d * d, axis=1).max()))
+
+
 def _undo_folds(V, Vn, u, F, cos_max, passes, n0=None):
     """Undo the step of the vertices of faces whose normal turned by more than the fold angle.
 
@@ -793,15 +799,11 @@ def _deform(V, model, settings, force_hook, callback, start_pairs) -> DeformResu
         # divergence checks
         if not np.all(np.isfinite(Vn)):
             raise DivergenceError(it, "non-finite vertex positions", V)
-        # (the largest squared length's root: the same number as the largest length, for
-        # one square root instead of one per edge)
-        d = Vn[E[:, 1]] - Vn[E[:, 0]]
-        Lmax = float(np.sqrt(np.add.reduce(d * d, axis=1).max()))
+        Lmax = _longest_row(Vn[E[:, 1]] - Vn[E[:, 0]])
         if Lmax > s.divergence_stretch * L0max:
             raise DivergenceError(it, f"an edge stretched to {Lmax:.4g}, more than "
                                   f"{s.divergence_stretch} x the longest initial edge ({L0max:.4g})", V)
-        d = Vn - V_start
-        travel = float(np.sqrt(np.add.reduce(d * d, axis=1).max()))
+        travel = _longest_row(Vn - V_start)
         if travel > s.divergence_travel * diag:
             raise DivergenceError(it, f"a vertex travelled {travel:.4g}, more than "
                                   f"{s.divergence_travel} x the bounding-box diagonal ({diag:.4g})", V)

@@ -59,6 +59,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..capture import Camera
+from ..mesh import row_norms
 
 __all__ = ["View", "Frame", "ForceWeights", "ForceNormalizer", "normalize_max", "total_force",
            "FORCE_NAMES", "ForceInputError"]
@@ -288,7 +289,7 @@ class ForceNormalizer:
     def scale_of(self, f, magnitudes=None) -> float:
         """The robust largest magnitude of ``f`` (0 for a zero force); ``magnitudes``: its
         vectors' lengths when the caller has them."""
-        mag = _lengths(np.asarray(f, np.float64)) if magnitudes is None else magnitudes
+        mag = row_norms(np.asarray(f, np.float64)) if magnitudes is None else magnitudes
         mag = mag[mag > 0]
         if mag.size == 0:
             return 0.0
@@ -296,7 +297,7 @@ class ForceNormalizer:
 
     def __call__(self, name: str, f) -> np.ndarray:
         f = np.asarray(f, dtype=np.float64)
-        mag = _lengths(f)
+        mag = row_norms(f)
         m = self.scale_of(f, mag)
         if np.isfinite(m):
             run = self.running and name not in self.fresh
@@ -308,16 +309,11 @@ class ForceNormalizer:
         # measured again: the same vectors clipped as when every one is.
         near = np.flatnonzero(mag >= scale * (1.0 - 1e-9)) if scale > 0 else mag[:0]
         if near.size:
-            gm = _lengths(g[near])
+            gm = row_norms(g[near])
             over = gm > 1.0
             if over.any():
                 g[near[over]] /= gm[over, None]
         return g
-
-
-def _lengths(f):
-    """Lengths (n,) of the rows of ``f`` (n, 3): ``sqrt(sum(f * f, axis=1))``."""
-    return np.sqrt(np.add.reduce(f * f, axis=1))
 
 
 def total_force(forces: Mapping[str, np.ndarray], weights: ForceWeights | Mapping[str, float] | None = None,
