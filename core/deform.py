@@ -429,12 +429,16 @@ class ForceModel:
             self._time("smoothness", t0)
         if w["drift"]:
             t0 = time.perf_counter()
-            # l_v, each vertex's nearest flow line, is searched at every iteration: searching
-            # only at each refresh raised the sample's worst-frame drift from 0.94 % to 1.02 %
+            # l_v, each vertex's nearest flow line, is found afresh at every iteration: searching
+            # only at each refresh raised the sample's worst-frame drift from 0.94 % to 1.02 %.
+            # The search reuses a vertex's line while it stays provably the nearest
+            # (core.forces.drift.FlowLines.nearest, reuse): 2-19 % of the vertices are
+            # searched again per iteration on the scale capture at 14,740 vertices, and the
+            # frame's track is the same bit for bit (ad hoc, one frame in one process).
             out["drift"], extra["drift_lines"] = drift_force(V, self.flow[0], self.flow[1], form=self.drift_form,
                                                              dead_zone=self.drift_dead_zone,
                                                              normals=normals if self.drift_normal else None,
-                                                             flow_lines=self._flow_lines)
+                                                             flow_lines=self._flow_lines, reuse_lines=True)
             self._time("drift", t0)
         if w["inertia"]:
             t0 = time.perf_counter()

@@ -178,6 +178,30 @@ def test_nearest_lines_exact_on_random_segments():
     assert np.mean(got == d.argmin(1)) > 0.95
 
 
+def test_nearest_line_reuse_gives_the_fresh_search_answer():
+    """FlowLines.nearest(reuse=True) searches again only the points that moved past their
+    margin, and answers as a fresh search does: over small moves (most points kept), a jump
+    (most searched again) and points whose margin is not positive (searched every time)."""
+    from elastic_mesh_capture.core.forces.drift import FlowLines
+    rng = np.random.default_rng(0)
+    s = rng.random((4000, 3)); e = s + 0.03 * rng.normal(size=(4000, 3))
+    lines = FlowLines(s, e)
+    q = rng.random((3000, 3))
+    assert np.array_equal(lines.nearest(q, reuse=True), lines.nearest(q))
+    margin = lines._held[2]
+    assert (margin <= 0).any() and (margin > 0).mean() > 0.5
+    kept = []
+    for step in [0.002] * 6 + [0.05] + [0.002] * 3:
+        q = q + step * rng.normal(size=q.shape)
+        q0 = lines._held[0].copy()
+        got = lines.nearest(q, reuse=True)
+        kept.append(np.mean(np.all(lines._held[0] == q0, axis=1)))
+        assert np.array_equal(got, lines.nearest(q))
+    assert min(kept[:6]) > 0.2 and kept[6] < 0.1
+    # another point count searches everything afresh
+    assert np.array_equal(lines.nearest(q[:100], reuse=True), lines.nearest(q[:100]))
+
+
 def test_inertia_pulls_towards_extrapolation():
     prev = np.array([[0.0, 0, 0], [1, 1, 1]])
     cur = np.array([[0.1, 0, 0], [1, 1, 1]])

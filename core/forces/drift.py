@@ -10,7 +10,10 @@ The motion flow (:mod:`core.motion_flow`) gives one line per vertex of the mesh 
   neighbouring line starts, i.e. about half an edge), then the exact segment distance to the
   lines of the ``k`` nearest samples (default :data:`NEAREST_SAMPLES`, 4). The true nearest
   line is missed only when ``k`` samples of other lines are nearer than ``spacing / 2`` plus
-  the true distance.
+  the true distance. While a deformation iterates, a vertex keeps its line without a new
+  search as long as it has moved less than half the gap between that line's distance and a
+  lower bound of every other line's (:meth:`FlowLines.nearest`, ``reuse``), which leaves the
+  line provably the nearest.
 * ``p`` is the point of ``l_v`` nearest to ``q``, ``t* = clip((q - s).u / |u|^2, 0, 1)``,
   ``u = e - s``.
 
@@ -130,31 +133,78 @@ class FlowLines:
         t = np.where(m[line] > 1, j / np.maximum(m[line] - 1, 1), 0.0)
         self.sample_line = line
         self.tree = cKDTree(s[line] + t[:, None] * (e - s)[line])
+        # the largest gap between two samples of one line: every point of a line is within
+        # half of it of one of the line's samples
+        self.sample_gap = float(np.max(L / np.maximum(m - 1, 1)))
+        self._held = None      # what nearest(..., reuse=True) last found (see there)
 
-    def nearest(self, q, k: int = NEAREST_SAMPLES) -> np.ndarray:
+    def nearest(self, q, k: int = NEAREST_SAMPLES, reuse: bool = False) -> np.ndarray:
         """Index (n,) of the line nearest to each point of ``q`` (exact segment distance among
         the lines of the ``k`` nearest samples).
 
         The points are split into one block per worker thread (:func:`core.threads.map_threads`),
         each searched whole: the tree query and the segment distances, which are numpy work on
-        the block's rows only. Each point's answer does not depend on the split."""
+        the block's rows only. Each point's answer does not depend on the split.
+
+        ``reuse=True`` is for querying the same points again as they move (a deformation's
+        iterations): the search then keeps, for each point, where it was last searched
+        ``q0``, its line and a margin ``m = (D2 - D1) / 2``. ``D1`` is the distance to that
+        line, ``D2`` a lower bound of the distance to every other line: the nearest other
+        candidate's exact distance, and ``d_k - gap / 2`` for the lines of no candidate
+        (their samples are all at least ``d_k``, the k-th sample's distance, away, and every
+        point of a line lies within half the largest sample gap of one of its samples).
+        While ``|q - q0| < m`` the line is still the exact nearest (distances change by at
+        most ``|q - q0|``), so only the points that moved farther, or whose margin was not
+        positive (the search's answer not provably exact), are searched again. Where the
+        plain search is exact -- all but the points of its documented miss -- the answer
+        is the same; exact ties aside, the reused answer is never farther than a fresh
+        search's. A call with a different number of points, or ``k``, searches every point.
+        """
         q = np.asarray(q, np.float64)
         kk = int(min(k, self.tree.n))
-        n_blocks = min(worker_count(), max(1, len(q) // _MIN_BLOCK))
+        held = self._held if reuse else None
+        if held is not None and held[0].shape == q.shape and held[3] == kk:
+            q0, lines, margin = held[:3]
+            todo = np.flatnonzero(~((margin > 0) & (np.sum((q - q0) ** 2, 1) < margin * margin)))
+        else:
+            q0, lines, margin = q.copy(), np.zeros(len(q), np.int64), np.zeros(len(q))
+            todo = None
+        sub = q if todo is None else q[todo]
+        n_blocks = min(worker_count(), max(1, len(sub) // _MIN_BLOCK))
         if n_blocks <= 1:
-            return self._nearest_block(q, kk)
-        b = np.linspace(0, len(q), n_blocks + 1).astype(np.int64)
-        return np.concatenate(map_threads(lambda i: self._nearest_block(q[b[i]:b[i + 1]], kk),
-                                          range(n_blocks)))
+            found, m = self._nearest_block(sub, kk)
+        else:
+            b = np.linspace(0, len(sub), n_blocks + 1).astype(np.int64)
+            parts = map_threads(lambda i: self._nearest_block(sub[b[i]:b[i + 1]], kk),
+                                range(n_blocks))
+            found = np.concatenate([f for f, _ in parts])
+            m = np.concatenate([g for _, g in parts])
+        if not reuse:
+            return found
+        if todo is None:
+            q0[:], lines[:], margin[:] = q, found, m
+        else:
+            q0[todo], lines[todo], margin[todo] = sub, found, m
+        self._held = (q0, lines, margin, kk)
+        return lines.copy()
 
-    def _nearest_block(self, q, kk: int) -> np.ndarray:
-        _, idx = self.tree.query(q, k=kk, workers=1)
+    def _nearest_block(self, q, kk: int):
+        """The nearest lines (n,) and their margins (n,) (see :meth:`nearest`)."""
+        dk, idx = self.tree.query(q, k=kk, workers=1)
+        dk = np.asarray(dk).reshape(len(q), kk)
         cand = self.sample_line[np.asarray(idx).reshape(len(q), kk)]
         qq = np.repeat(q, kk, axis=0)
         c = cand.ravel()
         p, _ = nearest_points_on_segments(qq, self.starts[c], self.ends[c])
         d2 = np.sum((qq - p) ** 2, 1).reshape(len(q), kk)
-        return cand[np.arange(len(q)), np.argmin(d2, axis=1)]
+        rows = np.arange(len(q))
+        best = np.argmin(d2, axis=1)
+        lines = cand[rows, best]
+        d1 = np.sqrt(d2[rows, best])
+        other = np.where(cand == lines[:, None], np.inf, d2).min(axis=1)
+        d_other = np.minimum(np.sqrt(other), dk[:, -1] - 0.5 * self.sample_gap)
+        # a hair below half the gap, so that rounding in the distances cannot flip a tie
+        return lines, 0.5 * (d_other - d1) * (1.0 - 1e-9) - 1e-12
 
 
 def nearest_lines(q, starts, ends, spacing: float | None = None,
@@ -166,7 +216,7 @@ def nearest_lines(q, starts, ends, spacing: float | None = None,
 
 def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None,
                 lines: np.ndarray | None = None, flow_lines: "FlowLines | None" = None,
-                dead_zone: float = 0.0, normals=None):
+                dead_zone: float = 0.0, normals=None, reuse_lines: bool = False):
     """Eq. (9): ``F_d(v) = grad E_d(q_v)`` on the nearest flow line.
 
     Parameters
@@ -183,6 +233,9 @@ def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None
         Use these line indices instead of searching (e.g. ``arange(n)``: each vertex's own).
     flow_lines : FlowLines, optional
         The same lines with their search tree prebuilt (pass it when iterating).
+    reuse_lines : bool
+        With ``flow_lines``: search again only the vertices that moved past their margin
+        since ``flow_lines`` last searched them (:meth:`FlowLines.nearest`, ``reuse``).
     dead_zone : float
         World units. The motion flow is a geometric registration: it is accurate across the
         surface but uncertain along it (on the sample captures its end points are off by about
@@ -208,7 +261,10 @@ def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None
     s = np.asarray(starts, np.float64)
     e = np.asarray(ends, np.float64)
     if lines is None:
-        lines = (flow_lines or FlowLines(s, e, spacing)).nearest(V)
+        if flow_lines is not None:
+            lines = flow_lines.nearest(V, reuse=reuse_lines)
+        else:
+            lines = FlowLines(s, e, spacing).nearest(V)
     lines = np.asarray(lines, np.int64)
     _, g = line_potential(V, s[lines], e[lines], form)
     if dead_zone > 0:
