@@ -659,7 +659,7 @@ def silhouette_coverage(V, F, camera: Camera, supersample: int = 4,
     if s < 1 or s != supersample:
         raise MetricsError(f"supersample must be a positive integer, got {supersample}")
     V, F = _check_mesh(V, F)
-    depth = render(V, F, camera, scale=float(s), cull_backfaces=cull_backfaces)[0]
+    depth = render(V, F, camera, scale=float(s), cull_backfaces=cull_backfaces, face_ids=False)[0]
     H, W = camera.height, camera.width
     if depth.shape != (H * s, W * s):            # image_size rounds; integer s is exact
         raise MetricsError(f"camera {camera.name!r}: supersampled render has shape {depth.shape}")

@@ -680,7 +680,7 @@ def bake_texture(V, F, uv, cameras: Sequence[Camera], images, size: int = 1024, 
         cos_all = np.einsum("ij,ij->i", nrm, to_c) / np.linalg.norm(to_c, axis=1)
         cand = np.flatnonzero(cos_all >= min_cos)
         ds = depth_scale if depth_scale is not None else min(1.0, 640.0 / max(cam.width, cam.height))
-        D, _ = render(V, F32, cam, ds, cull_backfaces)
+        D, _ = render(V, F32, cam, ds, cull_backfaces, face_ids=False)
         h, w = D.shape
         Xc = X[cand]
         z = cam.depth(Xc)

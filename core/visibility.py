@@ -78,7 +78,7 @@ def _check_shape(camera: Camera, shape):
 
 
 def render(V, F, camera: Camera, scale: float = 1.0, cull_backfaces: bool = False,
-           near: float = 1e-9):
+           near: float = 1e-9, face_ids: bool = True):
     """Rasterise a triangle mesh into a depth map and a face-index map (z-buffer).
 
     Scan conversion, vectorised over all triangles at once: every (triangle, pixel row) pair in
@@ -104,19 +104,21 @@ def render(V, F, camera: Camera, scale: float = 1.0, cull_backfaces: bool = Fals
         default.
     near : float
         Faces with a vertex at camera depth ``<= near`` (world units) are dropped.
+    face_ids : bool
+        False: skip the face-index map (the depth alone costs less) and return None for it.
 
     Returns
     -------
     depth : (H, W) float32
         Camera z of the nearest surface at each pixel centre, ``inf`` where empty.
-    face_ids : (H, W) int32
+    face_ids : (H, W) int32 or None
         Index of the face seen at each pixel, -1 where empty.
     """
     V = _as_V(V)
     F = _as_F(F, len(V))
     H, W = image_size(camera, scale)
     depth_inv = np.zeros(H * W, dtype=np.float32)          # 1 / z; 0 = empty (z = inf)
-    ids = np.full(H * W, -1, dtype=np.int32)
+    ids = np.full(H * W, -1, dtype=np.int32) if face_ids else None
     z = camera.depth(V)
     uv = pixel_coordinates(project_points(V, camera), camera, (H, W))
     vok = (z > near) & np.isfinite(uv).all(axis=1)
@@ -175,11 +177,12 @@ def render(V, F, camera: Camera, scale: float = 1.0, cull_backfaces: bool = Fals
     depth = np.full(H * W, np.inf, dtype=np.float32)
     hit = depth_inv > 0
     depth[hit] = 1.0 / depth_inv[hit]
-    return depth.reshape(H, W), ids.reshape(H, W)
+    return depth.reshape(H, W), (ids.reshape(H, W) if face_ids else None)
 
 
 def _scan(coef, nrow, fidx, W, depth_inv, ids):
-    """Scan-convert faces (columns of ``coef``, see :func:`render`) into the flat z-buffer."""
+    """Scan-convert faces (columns of ``coef``, see :func:`render`) into the flat z-buffer
+    (and the face-index map ``ids`` unless it is None)."""
     (mL0, cL0, mL1, cL1, mL2, cL2, mR0, cR0, mR1, cR1, mR2, cR2,
      bx0, bx1, by0, Az, Bz, Cz) = coef
     t = np.repeat(np.arange(len(nrow)), nrow)                       # face of each row
@@ -201,6 +204,8 @@ def _scan(coef, nrow, fidx, W, depth_inv, ids):
     zi = (Az[tt] * xs + Bz[tt] * ys + Cz[tt]).astype(np.float32)
     pix = ys.astype(np.int64) * W + xs.astype(np.int64)
     np.maximum.at(depth_inv, pix, zi)
+    if ids is None:
+        return
     win = zi >= depth_inv[pix]
     ids[pix[win]] = fidx[tt[win]]
 
@@ -218,7 +223,7 @@ def render_depth(V, F, camera: Camera, scale: float = 1.0, cull_backfaces: bool 
     >>> round(float(render_depth(V, F, cam)[24, 32]), 2)      # near the sphere's front, z = 4
     4.0
     """
-    return render(V, F, camera, scale, cull_backfaces)[0]
+    return render(V, F, camera, scale, cull_backfaces, face_ids=False)[0]
 
 
 def render_depths(V, F, cameras: Sequence[Camera], scale: float = 1.0,

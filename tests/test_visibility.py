@@ -90,6 +90,9 @@ def test_nearest_face_wins():
     assert D[49, 60] == pytest.approx(3.0) and I[49, 60] in (2, 3)
     assert D[20, 60] == pytest.approx(5.0)
     assert np.isinf(D[0, 0]) and I[0, 0] == -1
+    # the depth alone (no face-index map) is the same depth
+    D_only, none = VIS.render(V, F, cam, face_ids=False)
+    assert none is None and np.array_equal(D_only, D)
     # perspective-correct depth on a slanted plane: z = 4 + x at pixel column u
     V2 = np.array([[-1, -1, 3], [1, -1, 5], [1, 1, 5], [-1, 1, 3]], dtype=np.float64)
     D2 = VIS.render_depth(V2, F[:2], cam)
