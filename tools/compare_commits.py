@@ -52,15 +52,27 @@ def _load_other(tree: Path):
 
 
 def _track(tracker, data, frames, vertices, V0, F):
-    """Seconds of each tracked frame (frames[1:]) from the frame-0 mesh ``V0``."""
+    """Seconds of each tracked frame (frames[1:]) from the frame-0 mesh ``V0``, each frame's
+    diagnostics (stage seconds, process CPU seconds) and the last frame's vertices."""
     start = {"frame": int(frames[0]), "V": V0, "V_prev": V0, "faces": F, "rest": V0}
-    secs = []
+    secs, diags, V = [], [], None
     t0 = time.perf_counter()
-    for _ in tracker.track(data.frame, frames, tracker.TrackerSettings(vertices=vertices),
-                           resume=start):
+    for res in tracker.track(data.frame, frames, tracker.TrackerSettings(vertices=vertices),
+                             resume=start):
         secs.append(time.perf_counter() - t0)
+        diags.append(res.diagnostics)
+        V = res.V
         t0 = time.perf_counter()
-    return secs
+    return secs, diags, V
+
+
+def _stage_medians(diags):
+    """Median seconds per stage over the frames' diagnostics."""
+    import numpy as np
+
+    keys = sorted({k for d in diags for k in d.get("stage_seconds", {})})
+    return {k: float(np.median([d.get("stage_seconds", {}).get(k, 0.0) for d in diags]))
+            for k in keys}
 
 
 def main(argv=None) -> int:
@@ -112,19 +124,35 @@ def main(argv=None) -> int:
                                           log=lambda *a: None)
                 V0, F = first["V"][0], first["F"]
                 secs = {"other": [], "this": []}
+                diags = {"other": [], "this": []}
+                last = {}
                 for rep in range(args.repeat):
                     order = (("other", old), ("this", new))
                     for name, tracker in (order if rep % 2 == 0 else order[::-1]):
-                        s = _track(tracker, data, frames, nv, V0, F)
+                        s, d, V = _track(tracker, data, frames, nv, V0, F)
                         secs[name] += s
+                        diags[name] += d
+                        last.setdefault(name, V)
                         print(f"{nv} vertices, {name}, run {rep + 1}: "
                               + ", ".join(f"{x:.2f}" for x in s) + " s", flush=True)
                 med = {k: float(np.median(v)) for k, v in secs.items()}
                 ratio = med["this"] / med["other"]
+                cpu = {k: float(np.median([x["cpu_seconds"] for x in v if "cpu_seconds" in x]
+                                          or [np.nan])) for k, v in diags.items()}
+                stages = {k: _stage_medians(v) for k, v in diags.items()}
+                same = bool(np.array_equal(last["this"], last["other"]))
                 print(f"{nv} vertices: median {med['this']:.2f} s (working tree) against "
-                      f"{med['other']:.2f} s ({args.commit}), ratio {ratio:.3f}", flush=True)
+                      f"{med['other']:.2f} s ({args.commit}), ratio {ratio:.3f}; process CPU "
+                      f"per frame {cpu['this']:.2f} against {cpu['other']:.2f} s; last frame's "
+                      f"vertices {'the same bit for bit' if same else 'differ'}", flush=True)
+                for k in sorted(set(stages["this"]) | set(stages["other"]),
+                                key=lambda k: -stages["other"].get(k, 0.0)):
+                    print(f"  {k}: {stages['this'].get(k, 0.0):.3f} s against "
+                          f"{stages['other'].get(k, 0.0):.3f} s", flush=True)
                 out["runs"][str(nv)] = {"seconds": secs, "median": med, "ratio": ratio,
-                                        "vertices": int(len(V0))}
+                                        "vertices": int(len(V0)), "cpu_seconds_median": cpu,
+                                        "stage_seconds_median": stages,
+                                        "same_last_frame": same}
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)],
                            capture_output=True)
