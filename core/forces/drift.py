@@ -159,6 +159,8 @@ class FlowLines:
         plain search is exact -- all but the points of its documented miss -- the answer
         is the same; exact ties aside, the reused answer is never farther than a fresh
         search's. A call with a different number of points, or ``k``, searches every point.
+        What is kept belongs to this object: one deformation's points at a time, from one
+        thread at a time.
         """
         q = np.asarray(q, np.float64)
         kk = int(min(k, self.tree.n))
