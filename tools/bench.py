@@ -386,8 +386,7 @@ def bench_capture(data: CaptureData, settings, args, log=print) -> tuple[dict, d
         d["stage_seconds"] = dg.get("stage_seconds", {})
     tex = texture_errors(Vs, F, data, done) if len(Vs) > 1 else []
     track_secs = [s for s in run["seconds"][1:] if np.isfinite(s)]
-    stage_keys = sorted({k for d in tr[1:] for k in d["stage_seconds"]})
-    stages = {k: float(np.median([d["stage_seconds"].get(k, 0.0) for d in tr[1:]])) for k in stage_keys}
+    stages = stage_medians(tr[1:])
     methods["tracker"] = {"frames": tr, "summary": summarize_method(tr, {
         "topology_constant": True, "vertices": int(len(Vs[0])), "error": run["error"],
         "texture_error": float(np.mean(tex)) if tex else float("nan"),
@@ -871,6 +870,14 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
 SPEED_TARGETS = {15000: 3.0, 35000: 10.0}
 
 
+def stage_medians(diags) -> dict:
+    """Median seconds per stage over frames' diagnostics (``stage_seconds``; a stage a frame
+    lacks counts 0 there)."""
+    keys = sorted({k for d in diags for k in d.get("stage_seconds", {})})
+    return {k: float(np.median([d.get("stage_seconds", {}).get(k, 0.0) for d in diags]))
+            for k in keys}
+
+
 def bench_speed(args, settings, log=print) -> dict:
     """Seconds per frame on the ``scale`` capture (35k vertices, 15 cameras 1024x768), in a
     subprocess so that its peak memory is the tracker's alone."""
@@ -908,14 +915,12 @@ def speed_worker(folder, vertices: int, frames: int) -> dict:
     run = run_tracker(data, fr, st, log=lambda *a: print(*a, file=sys.stderr))
     secs = run["seconds"][1:]
     diags = run["diagnostics"][1:]
-    keys = sorted({k for d in diags for k in d.get("stage_seconds", {})})
     return {"capture": str(folder), "vertices": int(len(run["V"][0])), "cameras": len(data.rig),
             "resolution": [data.rig[0].width, data.rig[0].height], "frames": len(run["V"]),
             "initial_seconds": run["seconds"][0],
             "seconds_per_frame_median": float(np.median(secs)) if secs else float("nan"),
             "seconds_per_frame": secs, "error": run["error"],
-            "stage_seconds_median": {k: float(np.median([d["stage_seconds"].get(k, 0.0) for d in diags]))
-                                     for k in keys},
+            "stage_seconds_median": stage_medians(diags),
             "read_ahead_seconds_median": (float(np.median(ra)) if (ra := [
                 d["read_ahead_seconds"] for d in diags if "read_ahead_seconds" in d]) else None),
             "cpu_seconds_per_frame_median": (float(np.median(cs)) if (cs := [

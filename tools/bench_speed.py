@@ -36,6 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
+from tools.bench import stage_medians  # noqa: E402
 from tools.pkg import load_package  # noqa: E402
 
 load_package()
@@ -61,11 +62,6 @@ def machine() -> str:
         pass
     la = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     return f"{socket.gethostname()}, {cpu}, {os.cpu_count()} cores, load average {la}"
-
-
-def _median_stages(diags):
-    keys = sorted({k for d in diags for k in d.get("stage_seconds", {})})
-    return {k: float(np.median([d["stage_seconds"].get(k, 0.0) for d in diags])) for k in keys}
 
 
 def _fmt_stages(st):
@@ -249,7 +245,7 @@ def part_b(n_frames, vertex_counts):
         ious = [min(d["silhouette_iou"].values()) for d in diags]
         print(f"  {len(V)} vertices: per frame median {np.median(secs):.2f} s (frames {', '.join(f'{s:.2f}' for s in secs)};"
               f" process CPU median {np.median(cpu):.2f} s; iterations {its}; min IoU {min(ious):.4f}{err})")
-        print(f"    stages (median s/frame): {_fmt_stages(_median_stages(diags))}")
+        print(f"    stages (median s/frame): {_fmt_stages(stage_medians(diags))}")
         out[nv] = float(np.median(secs))
     return out
 

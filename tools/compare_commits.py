@@ -66,15 +66,6 @@ def _track(tracker, data, frames, vertices, V0, F):
     return secs, diags, V
 
 
-def _stage_medians(diags):
-    """Median seconds per stage over the frames' diagnostics."""
-    import numpy as np
-
-    keys = sorted({k for d in diags for k in d.get("stage_seconds", {})})
-    return {k: float(np.median([d.get("stage_seconds", {}).get(k, 0.0) for d in diags]))
-            for k in keys}
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("commit")
@@ -139,7 +130,7 @@ def main(argv=None) -> int:
                 ratio = med["this"] / med["other"]
                 cpu = {k: float(np.median([x["cpu_seconds"] for x in v if "cpu_seconds" in x]
                                           or [np.nan])) for k, v in diags.items()}
-                stages = {k: _stage_medians(v) for k, v in diags.items()}
+                stages = {k: bench.stage_medians(v) for k, v in diags.items()}
                 same = bool(np.array_equal(last["this"], last["other"]))
                 print(f"{nv} vertices: median {med['this']:.2f} s (working tree) against "
                       f"{med['other']:.2f} s ({args.commit}), ratio {ratio:.3f}; process CPU "

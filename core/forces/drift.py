@@ -165,12 +165,10 @@ class FlowLines:
         q = np.asarray(q, np.float64)
         kk = int(min(k, self.tree.n))
         held = self._held if reuse else None
+        todo = None                     # points to search (None: every point)
         if held is not None and held[0].shape == q.shape and held[3] == kk:
             q0, lines, margin = held[:3]
             todo = np.flatnonzero(~((margin > 0) & (np.sum((q - q0) ** 2, 1) < margin * margin)))
-        else:
-            q0, lines, margin = q.copy(), np.zeros(len(q), np.int64), np.zeros(len(q))
-            todo = None
         sub = q if todo is None else q[todo]
         n_blocks = min(worker_count(), max(1, len(sub) // _MIN_BLOCK))
         if n_blocks <= 1:
@@ -184,11 +182,11 @@ class FlowLines:
         if not reuse:
             return found
         if todo is None:
-            q0[:], lines[:], margin[:] = q, found, m
+            q0, lines, margin = q.copy(), found, m
         else:
             q0[todo], lines[todo], margin[todo] = sub, found, m
         self._held = (q0, lines, margin, kk)
-        return lines.copy()
+        return lines.copy()            # the kept array changes in place at later calls
 
     def _nearest_block(self, q, kk: int):
         """The nearest lines (n,) and their margins (n,) (see :meth:`nearest`)."""
