@@ -218,7 +218,7 @@ def test_recorder_catches_typos(addon):
 
 
 # -- imported --------------------------------------------------------------------------------
-def test_import_then_preview_silhouettes(capture_dir):
+def test_import_then_preview_silhouettes(addon, capture_dir):
     from elastic_mesh_capture.addon.operators.silhouettes import PREVIEW_PROP
     from elastic_mesh_capture.core.capture_file import load_capture
     from elastic_mesh_capture.core.observations import FrameLoader

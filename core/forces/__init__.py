@@ -121,6 +121,10 @@ class View:
         self.image = np.ascontiguousarray(img, dtype=np.float32)
         self.mask = mask
 
+    def has_cached(self, key) -> bool:
+        """Whether the derived image ``key`` (``"contour"``, ``"gradient"``, ...) is built."""
+        return key in self._cache
+
     def _cached(self, key, fn):
         if key not in self._cache:
             self._cache[key] = fn()

@@ -106,14 +106,22 @@ def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
                               f"({len(V)}, {len(views)}) (vertices x views)")
     act = contour if visible is None else contour & np.asarray(visible, bool)
     F = np.zeros_like(V)
-    # the views' contour distance transforms (cached on first use) built on the thread pool
-    map_threads(lambda v: v.contour_lookup, [views[c] for c in np.flatnonzero(act.any(0))])
+    # the views' contour distance transforms (cached on first use) built on the thread pool;
+    # once every view has its own, the pool is not called (a call costs ~1 ms for nothing)
+    todo = [views[c] for c in np.flatnonzero(act.any(0)) if not views[c].has_cached("contour")]
+    map_threads(lambda v: v.contour_lookup, todo)
     def one_view(c):
         idx = np.flatnonzero(act[:, c])
         _, d = silhouette_offsets(V, views[c], idx, tolerance)
         return idx, np.einsum("ij,ij->i", N[idx], d)[:, None] * N[idx]
 
-    # the views' offsets on the thread pool, summed here in view order (the same sums)
-    for idx, f in map_threads(one_view, [c for c in range(len(views)) if act[:, c].any()]):
-        F[idx] += f
+    # The views' offsets one after the other on this thread, summed in view order. A view's
+    # work is a few dozen numpy calls on a few hundred contour vertices, held up by the GIL
+    # rather than by arithmetic: on the thread pool the 15 views of the scale capture (14,740
+    # vertices, 220-400 contour vertices per view) took 15.6 ms per call against 10.0 ms here
+    # (median of 30 calls, the same force bit for bit; ad hoc, one iterate's inputs).
+    for c in range(len(views)):
+        if act[:, c].any():
+            idx, f = one_view(c)
+            F[idx] += f
     return F
