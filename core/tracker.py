@@ -744,7 +744,9 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
         return flow, springs, n_clusters, support_info
 
     def textures():
-        """The C_v0 textures at t and the texture classification's leader (Eq. (13), (14))."""
+        """The C_v0 textures at t and the texture classification's leader (Eq. (13), (14)),
+        then F_n's rotations of the velocities (TrackerSettings.inertia_rotation; None when
+        off)."""
         ts = time.perf_counter()
         reference, leader = None, None
         if w.alpha and state.frame is not None:
@@ -758,19 +760,23 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
             first = state.anchor(e)
             reference = first if reference is None else reference.combined(first)
         stages["reference"] = time.perf_counter() - ts
-        return reference, leader
+        rotations = None
+        if w.epsilon and settings.inertia_rotation:
+            # F_n's prediction turns each velocity with the surface
+            # (TrackerSettings.inertia_rotation); it needs only q^t and q^{t-1}
+            ts = time.perf_counter()
+            rotations = local_rotations(V_t, state.V_prev,
+                                        topology.rings(settings.inertia_rings))
+            stages["inertia_rotations"] = time.perf_counter() - ts
+        return reference, leader, rotations
 
-    # steps 2-3 and the textures of t depend only on the mesh of t and the observations, not
-    # on each other: they run side by side (core.threads.run_beside; stage times overlap)
-    (flow, springs, n_clusters, support_info), (reference, leader) = run_beside(motion, textures)
-
-    rotations = None
-    if w.epsilon and settings.inertia_rotation:
-        # F_n's prediction turns each velocity with the surface (TrackerSettings.inertia_rotation)
-        ts = time.perf_counter()
-        rotations = local_rotations(V_t, state.V_prev,
-                                    topology.rings(settings.inertia_rings))
-        stages["inertia_rotations"] = time.perf_counter() - ts
+    # Steps 2-3 and the textures of t (with F_n's rotations) depend only on the meshes of t
+    # and t-1 and the observations, not on each other: they run side by side
+    # (core.threads.run_beside; stage times overlap). The motion flow is the longer of the
+    # two (at 34,129 vertices 2.2 s against 1.6 s), so the rotations, which ran after both,
+    # fill the wait for it.
+    ((flow, springs, n_clusters, support_info),
+     (reference, leader, rotations)) = run_beside(motion, textures)
     # 4. deform
     model = ForceModel(F, V_t, frame, w, springs=springs, reference=reference, flow=flow,
                        current=V_t, previous=state.V_prev, drift_form=settings.drift_form,

@@ -394,8 +394,10 @@ def projection_jacobian(camera, X):
     # Filling A's strided rows one by one, and J's below, took 4.1 ms for the 12,370 points of
     # one camera on the scale capture; the two products take 1.8 ms (same values to 2e-16)
     C = np.stack([iz, x * iz, y * iz], axis=1)
-    zero = np.zeros(3)
-    B = np.array([np.r_[R[0], R[1]], np.r_[-R[2], zero], np.r_[zero, -R[2]]])
+    # B = [[R0, R1], [-R2, 0], [0, -R2]], filled in place (np.r_ and np.block cost ~0.1 ms a
+    # call with the GIL held, a few per cent of a camera's F_e on the pool)
+    B = np.zeros((3, 6))
+    B[0, :3], B[0, 3:], B[1, :3], B[2, 3:] = R[0], R[1], -R[2], -R[2]
     A = (C @ B).reshape(len(X), 2, 3)
     if camera.has_distortion:
         eps = 1e-7
@@ -413,7 +415,8 @@ def projection_jacobian(camera, X):
     # J = K2 A with K2 = [[fx, skew], [0, fy]]: on A's rows flattened to (k, 6), one product
     # with the (6, 6) matrix that mixes them
     I3 = np.eye(3)
-    M = np.block([[K[0, 0] * I3, np.zeros((3, 3))], [K[0, 1] * I3, K[1, 1] * I3]])
+    M = np.zeros((6, 6))
+    M[:3, :3], M[3:, :3], M[3:, 3:] = K[0, 0] * I3, K[0, 1] * I3, K[1, 1] * I3
     J = (A.reshape(len(X), 6) @ M).reshape(len(X), 2, 3)
     return uv, J
 
