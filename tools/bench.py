@@ -1463,6 +1463,11 @@ def main(argv=None) -> int:
             settings = core_cli.apply_settings(settings, pairs)
         names = ([] if args.captures == "none" else args.captures.split(",")) if args.captures \
             else list(DEFAULT_CAPTURES)
+        if not args.skip_issue3 and "sample" not in names:
+            # the issue-3 section scores the sample's frame-0 mesh: without the sample's run
+            # it would be rewritten without that part
+            ap.error("the issue-3 section needs the sample capture: add sample to --captures "
+                     "(e.g. --captures sample) or pass --skip-issue3")
         sys.path.insert(0, str(ROOT / "samples"))
         from render_capture import SIZES, ensure_capture
 
