@@ -51,6 +51,25 @@ def _load_other(tree: Path):
     return tracker
 
 
+def scale_frames(tool: str, n_frames: int):
+    """The ``scale`` capture (``bench.CaptureData``), its first ``n_frames + 1`` frames and the
+    machine's facts (printed), or None with the reason on stderr when the capture is not
+    rendered into the cache."""
+    import bench
+    from render_capture import default_out
+
+    folder = default_out("scale", "full")
+    if not folder.exists():
+        print(f"{tool}: {folder} is missing (./emc bench renders the scale capture)",
+              file=sys.stderr)
+        return None
+    data = bench.CaptureData(folder, "scale")
+    m = bench.machine_info()
+    print(f"machine: {m['hostname']} ({m['cpu']}, {m['cores']} logical cores), load average "
+          f"{m['load_average']}, {m['date']}")
+    return data, data.frames[:n_frames + 1], m
+
+
 def _track(tracker, data, frames, vertices, V0, F):
     """Seconds of each tracked frame (frames[1:]) from the frame-0 mesh ``V0``, each frame's
     diagnostics (stage seconds, process CPU seconds) and the last frame's vertices."""
@@ -88,18 +107,10 @@ def main(argv=None) -> int:
         print(f"compare_commits: core/{{{','.join(SHARED)}}}.py differ between {args.commit} and "
               "the working tree; the two trackers cannot share them", file=sys.stderr)
         return 2
-    from render_capture import default_out
-
-    folder = default_out("scale", "full")
-    if not folder.exists():
-        print(f"compare_commits: {folder} is missing (./emc bench renders the scale capture)",
-              file=sys.stderr)
+    found = scale_frames("compare_commits", args.frames)
+    if found is None:
         return 2
-    data = bench.CaptureData(folder, "scale")
-    frames = data.frames[:args.frames + 1]
-    m = bench.machine_info()
-    print(f"machine: {m['hostname']} ({m['cpu']}, {m['cores']} logical cores), load average "
-          f"{m['load_average']}, {m['date']}")
+    data, frames, m = found
     # "commit" is the other version; "working_tree" this one (its HEAD, "+dirty core" when
     # core/ has uncommitted changes)
     out = {"commit": args.commit, "working_tree": bench._COMMIT,

@@ -39,20 +39,13 @@ def main(argv=None) -> int:
     import numpy as np
 
     import bench
-    from compare_commits import _track
+    from compare_commits import _track, scale_frames
     from elastic_mesh_capture.core import tracker
-    from render_capture import default_out
 
-    folder = default_out("scale", "full")
-    if not folder.exists():
-        print(f"compare_threads: {folder} is missing (./emc bench renders the scale capture)",
-              file=sys.stderr)
+    found = scale_frames("compare_threads", args.frames)
+    if found is None:
         return 2
-    data = bench.CaptureData(folder, "scale")
-    frames = data.frames[:args.frames + 1]
-    m = bench.machine_info()
-    print(f"machine: {m['hostname']} ({m['cpu']}, {m['cores']} logical cores), load average "
-          f"{m['load_average']}, {m['date']}")
+    data, frames, m = found
     out = {"commit": bench._COMMIT, "frames": [int(f) for f in frames], "machine": m, "runs": {}}
     before = os.environ.get("EMC_THREADS")
     try:
