@@ -773,8 +773,9 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     # Steps 2-3 and the textures of t (with F_n's rotations) depend only on the meshes of t
     # and t-1 and the observations, not on each other: they run side by side
     # (core.threads.run_beside; stage times overlap). The motion flow is the longer of the
-    # two (at 34,129 vertices 2.2 s against 1.6 s), so the rotations, which ran after both,
-    # fill the wait for it.
+    # two (on the scale capture at 34,123 vertices 2.2 s against 1.6 to 1.7 s per frame,
+    # docs/benchmarks/experiments/compare_7cc5671_silhouette.json), so the rotations, which
+    # ran after both, fill the wait for it.
     ((flow, springs, n_clusters, support_info),
      (reference, leader, rotations)) = run_beside(motion, textures)
     # 4. deform

@@ -1288,7 +1288,8 @@ def build_report(results: dict, plots: str = "docs/benchmarks") -> str:
 
 
 SPEED_OVERLAP_NOTE = (
-    "Stages overlap: *motion_flow* (with *classify*) runs beside *reference* "
+    "Stages overlap: *motion_flow* (with *classify*) runs beside *reference* and then "
+    "*inertia_rotations* "
     "(`core.threads.run_beside`), and the stages inside *deform* are parts of it. Reading a frame "
     "and carving its flow hull are done ahead, on a background thread while the frame before it "
     "deforms (`core.threads.Prefetch`): {:.2f} s per frame (median), outside the frame's time "

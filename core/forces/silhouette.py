@@ -117,7 +117,7 @@ def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
 
     # The views' offsets one after the other on this thread, summed in view order. A view's
     # work is a few dozen numpy calls on a few hundred contour vertices, held up by the GIL
-    # rather than by arithmetic: on the thread pool the 15 views of the scale capture (14,740
+    # rather than by arithmetic: on the thread pool the 15 views of the scale capture (14,723
     # vertices, 220-400 contour vertices per view) took 15.6 ms per call against 10.0 ms here
     # (median of 30 calls, the same force bit for bit; ad hoc, one iterate's inputs).
     for c in range(len(views)):
