@@ -242,3 +242,15 @@ def test_sensitivity_tracks_from_jittered_starts_and_reports_the_spread(monkeypa
            f"*{bench.TRUTH_ROW}* left out) {bench._pct(max(worst) - min(worst))}" in text
     assert (f"from a frame-0 mesh on the ground truth the worst frame drifts "
             f"{bench._pct(rows[bench.TRUTH_ROW]['drift_worst'])}") in text
+
+
+def test_issue3_section_is_not_rewritten_without_the_sample(tmp_path, capsys):
+    # --captures none with the issue-3 section on used to rewrite it without the sample's
+    # frame-0 figures; now it stops before running anything and names the way out
+    out = tmp_path / "bench"
+    with pytest.raises(SystemExit) as e:
+        bench.main(["--captures", "none", "--skip-speed", "--out-dir", str(out),
+                    "--report", str(tmp_path / "B.md")])
+    assert e.value.code == 2
+    assert "--skip-issue3" in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "B.md").exists()
