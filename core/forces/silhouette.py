@@ -108,8 +108,9 @@ def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
     F = np.zeros_like(V)
     # the views' contour distance transforms (cached on first use) built on the thread pool;
     # once every view has its own, the pool is not called (a call costs ~1 ms for nothing)
-    todo = [views[c] for c in np.flatnonzero(act.any(0)) if not views[c].has_cached("contour")]
-    map_threads(lambda v: v.contour_lookup, todo)
+    cols = np.flatnonzero(act.any(0))          # the views with a force to give
+    map_threads(lambda v: v.contour_lookup,
+                [views[c] for c in cols if not views[c].has_cached("contour")])
     def one_view(c):
         idx = np.flatnonzero(act[:, c])
         _, d = silhouette_offsets(V, views[c], idx, tolerance)
@@ -120,8 +121,7 @@ def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
     # rather than by arithmetic: on the thread pool the 15 views of the scale capture (14,723
     # vertices, 220-400 contour vertices per view) took 15.6 ms per call against 10.0 ms here
     # (median of 30 calls, the same force bit for bit; ad hoc, one iterate's inputs).
-    for c in range(len(views)):
-        if act[:, c].any():
-            idx, f = one_view(c)
-            F[idx] += f
+    for c in cols:
+        idx, f = one_view(c)
+        F[idx] += f
     return F
