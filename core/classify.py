@@ -32,6 +32,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from .mesh import edges
+from .rowops import row_min, row_norms
 
 __all__ = ["ClassifyError", "classify_motion", "fit_rigid", "rigidify", "stiffen_springs",
            "min_gradient_strength", "texture_significance", "surface_graph",
@@ -230,7 +231,7 @@ def classify_motion(starts, ends, min_length=None, position_radius=None,
     min_length = h if min_length is None else float(min_length)
     radius = 1.5 * h if position_radius is None else float(position_radius)
     D = E - S
-    length = np.linalg.norm(D, axis=1)
+    length = row_norms(D)
     long_ = np.flatnonzero(length >= min_length)
     empty = (labels, np.zeros((0, 3, 3)), np.zeros((0, 3))) if return_fits else labels
     if len(long_) < max(int(min_cluster_size), 1):
@@ -363,7 +364,7 @@ def min_gradient_strength(grad, visible, grad_prev=None, visible_prev=None):
         if g.ndim != 2 or g.shape != v.shape:
             raise ClassifyError(f"{name}: gradient {g.shape} and visibility {v.shape} must be the "
                                 "same (N, C) shape")
-        return np.where(v, g, np.inf).min(axis=1, initial=np.inf)
+        return row_min(np.where(v, g, np.inf)) if v.shape[1] else np.full(len(v), np.inf)
 
     m = one(grad, visible, "t+1")
     if grad_prev is not None or visible_prev is not None:
@@ -414,7 +415,7 @@ def surface_graph(V, F, edges_=None) -> sp.csr_matrix:
     n = len(V)
     if E.size and E.max() >= n:
         raise ClassifyError(f"face indices must lie in [0, {n})")
-    w = np.maximum(np.linalg.norm(V[E[:, 1]] - V[E[:, 0]], axis=1), np.finfo(float).tiny)
+    w = np.maximum(row_norms(V[E[:, 1]] - V[E[:, 0]]), np.finfo(float).tiny)
     return sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([E[:, 0], E[:, 1]]),
                                                    np.concatenate([E[:, 1], E[:, 0]]))),
                          shape=(n, n))

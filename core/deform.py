@@ -154,7 +154,8 @@ from .forces.repulsive import repulsive_force
 from .forces.silhouette import silhouette_force
 from .forces.smoothness import Springs, scale_free_rest, smoothness_force, springs_for_mesh
 from .mesh import MeshTopology
-from .mesh import face_cross, face_normals, row_norms, vertex_normals
+from .mesh import face_cross, face_normals, vertex_normals
+from .rowops import row_any, row_norms, row_sq
 from .threads import blas_threads, map_threads
 
 __all__ = ["DivergenceError", "IntegratorSettings", "MeshState", "ForceModel", "DeformResult",
@@ -392,7 +393,7 @@ class ForceModel:
                                               topology=self.topology.edge_faces(), planes=planes),
                 zip(cams, depths)), axis=1)
         self._time("refresh", t0)
-        return MeshState(vis, contour, ~vis.any(axis=1))
+        return MeshState(vis, contour, ~row_any(vis))
 
     def forces(self, V, state: MeshState, velocity=None, normals=None) -> tuple[dict, dict]:
         """Raw (unnormalised) forces at ``V``: ``({name: (n, 3)}, extras)`` where extras holds
@@ -476,7 +477,7 @@ class DeformResult:
 def _longest_row(d) -> float:
     """``row_norms(d).max()``: the root of the largest squared length, the same number for
     one square root instead of one per row."""
-    return float(np.sqrt(np.add.reduce(d * d, axis=1).max()))
+    return float(np.sqrt(row_sq(d).max()))
 
 
 def _undo_folds(V, Vn, u, F, cos_max, passes, n0=None):
@@ -605,7 +606,7 @@ class _ContactGuard:
 
     def _moved_faces(self, V, V_next):
         """(m,) bool: faces with a vertex that is not where it was."""
-        ch = np.any(V_next != V, axis=1)
+        ch = row_any(V_next != V)
         F = self.F
         return ch[F[:, 0]] | ch[F[:, 1]] | ch[F[:, 2]]
 
@@ -620,7 +621,7 @@ class _ContactGuard:
             nb = n[b]                                          # the other face's normal
             side = np.sign(np.einsum("pkj,pj->pk", C[vs] - C[F[b, 0]][:, None, :], nb))
             np.add.at(m, vs.ravel(), (side[:, :, None] * nb[:, None, :]).reshape(-1, 3))
-        ln = np.linalg.norm(m, axis=1)
+        ln = row_norms(m)
         idx = np.flatnonzero(ln > 0)
         m = m[idx] / ln[idx, None]
         d = V[idx] - C[idx]
@@ -673,7 +674,7 @@ def guarded_move(V, V_target, F, settings: IntegratorSettings | None = None, sta
     if s.collision_every > 0:
         guard = _ContactGuard(V, F, s, start_pairs, topology)
         Vn, u = guard(Vn, u)
-    held = int(np.count_nonzero(np.any(Vn != target, axis=1)))
+    held = int(np.count_nonzero(row_any(Vn != target)))
     return Vn, held
 
 
@@ -721,7 +722,7 @@ def _deform(V, model, settings, force_hook, callback, start_pairs) -> DeformResu
     V_start = V.copy()
     e = model.edge_length
     E = model.edges
-    L0max = float(np.linalg.norm(V[E[:, 1]] - V[E[:, 0]], axis=1).max())
+    L0max = float(row_norms(V[E[:, 1]] - V[E[:, 0]]).max())
     diag = float(np.linalg.norm(V.max(0) - V.min(0)))
     u = np.zeros_like(V)
     norm = ForceNormalizer(s.percentile, fresh=s.fresh_scale)
@@ -837,7 +838,7 @@ def _deform(V, model, settings, force_hook, callback, start_pairs) -> DeformResu
     if release:
         guard.stats["vertices_released"] = int(ever_released.sum())
     model.timings["contact_guard"] = [guard.stats["seconds"]]
-    result.force_means = {k: float(np.linalg.norm(f, axis=1).mean()) for k, f in raw.items()}
+    result.force_means = {k: float(row_norms(f).mean()) for k, f in raw.items()}
     result.extras = extra
     result.state = state
     result.seconds = time.perf_counter() - t_start

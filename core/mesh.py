@@ -15,6 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
+from .rowops import column_max, column_min, row_any, row_max, row_norms
 from .threads import map_threads, worker_count
 
 __all__ = [
@@ -87,11 +88,11 @@ def icosphere(subdivisions: int = 2, radius: float = 1.0):
                   [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
                   [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
                   [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int32)
-    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    V /= row_norms(V, keepdims=True)
     for _ in range(int(subdivisions)):
         E, inv = _edges_with_inverse(F)
         mid = V[E[:, 0]] + V[E[:, 1]]
-        mid /= np.linalg.norm(mid, axis=1, keepdims=True)
+        mid /= row_norms(mid, keepdims=True)
         m = len(V) + inv.reshape(-1, 3)          # midpoint index of face edges (0-1, 1-2, 2-0)
         a, b, c = F[:, 0], F[:, 1], F[:, 2]
         ab, bc, ca = m[:, 0], m[:, 1], m[:, 2]
@@ -260,7 +261,7 @@ def spring_lengths(V, springs) -> np.ndarray:
     """
     V = _as_V(V)
     S = np.asarray(springs, dtype=np.int64).reshape(-1, 2)
-    return np.linalg.norm(V[S[:, 1]] - V[S[:, 0]], axis=1)
+    return row_norms(V[S[:, 1]] - V[S[:, 0]])
 
 
 def edge_lengths(V, F) -> np.ndarray:
@@ -348,12 +349,6 @@ def face_cross(V, F) -> np.ndarray:
     return _face_cross(V, _as_F(F, len(V)))
 
 
-def row_norms(x, keepdims=False):
-    """``np.linalg.norm(x, axis=1)`` bit for bit (the same ``sqrt(add.reduce(x * x))``),
-    without the copy its ``conj()`` makes of a real array."""
-    return np.sqrt(np.add.reduce(x * x, axis=1, keepdims=keepdims))
-
-
 def face_normals(V, F, cross=None) -> np.ndarray:
     """Unit face normals (m, 3), right-hand rule; zero for degenerate faces.
 
@@ -370,7 +365,7 @@ def face_areas(V, F) -> np.ndarray:
     """Face areas (m,), in squared world units."""
     V = _as_V(V)
     F = _as_F(F, len(V))
-    return 0.5 * np.linalg.norm(_face_cross(V, F), axis=1)
+    return 0.5 * row_norms(_face_cross(V, F))
 
 
 def vertex_normals(V, F, cross=None) -> np.ndarray:
@@ -408,7 +403,7 @@ def bounding_box(V):
     V = _as_V(V)
     if len(V) == 0:
         raise MeshError("bounding box of an empty vertex array")
-    return V.min(axis=0), V.max(axis=0)
+    return column_min(V), column_max(V)
 
 
 def remove_unreferenced(V, F):
@@ -511,13 +506,13 @@ def _unfolded_diagonals(V, F):
     a, b = V[E[:, 0]], V[E[:, 1]]
     c, d = V[opp[:, 0]], V[opp[:, 1]]
     e = b - a
-    L = np.linalg.norm(e, axis=1)
+    L = row_norms(e)
     with np.errstate(invalid="ignore", divide="ignore"):
         u = e / L[:, None]
         xc = np.einsum("ij,ij->i", c - a, u)
         xd = np.einsum("ij,ij->i", d - a, u)
-        yc = np.linalg.norm(c - a - xc[:, None] * u, axis=1)
-        yd = np.linalg.norm(d - a - xd[:, None] * u, axis=1)
+        yc = row_norms(c - a - xc[:, None] * u)
+        yd = row_norms(d - a - xd[:, None] * u)
         length = np.hypot(xc - xd, yc + yd)
         x0 = xc + (xd - xc) * yc / (yc + yd)      # where the unfolded segment crosses the edge
     ok = (L > 0) & (yc > 0) & (yd > 0) & (x0 > 0) & (x0 < L)
@@ -569,7 +564,7 @@ def geodesic_distances(V, F, sources, max_distance: float | None = None,
     if src.size and (src.min() < 0 or src.max() >= n):
         raise MeshError(f"source vertex indices must lie in [0, {n})")
     E = edges(F)
-    w = np.linalg.norm(V[E[:, 1]] - V[E[:, 0]], axis=1)
+    w = row_norms(V[E[:, 1]] - V[E[:, 0]])
     if method == "unfolded":
         D2, w2 = _unfolded_diagonals(V, F)
         E = np.vstack([E, D2])
@@ -634,8 +629,8 @@ def _home_pairs(cell_ids, tri_ids, tags):
         e = np.zeros(0, dtype=np.int64)
         return e, e
     first = np.repeat(pos, n_after)
-    offs = np.arange(total) - np.repeat(np.cumsum(n_after) - n_after, n_after)
-    second = first + 1 + offs
+    # second = first + 1 + (the pair's rank among its first entry's partners), as one repeat
+    second = np.arange(total) + np.repeat(pos + 1 - (np.cumsum(n_after) - n_after), n_after)
     # the home test on the tags before the triangles are gathered (half the pairs go)
     home = np.flatnonzero((tags[first] | tags[second]) == 7)
     first, second = first[home], second[home]
@@ -699,7 +694,7 @@ def _face_cells(ilo, ihi, dims, faces=None):
     f = np.arange(len(ilo)) if faces is None else np.asarray(faces, np.int64)
     lo3 = ilo[f]
     span = ihi[f] - lo3 + 1
-    ncell = span.prod(axis=1)
+    ncell = span[:, 0] * span[:, 1] * span[:, 2]
     e = np.repeat(np.arange(len(f)), ncell)
     k = np.arange(int(ncell.sum())) - np.repeat(np.cumsum(ncell) - ncell, ncell)
     sx, sy = span[e, 0], span[e, 1]
@@ -788,12 +783,13 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
     lo = np.minimum(np.minimum(T[:, 0], T[:, 1]), T[:, 2])
     hi = np.maximum(np.maximum(T[:, 0], T[:, 1]), T[:, 2])
     if cell_size is None:
-        ext = (hi - lo).max(axis=1)
-        cell_size = float(np.median(ext)) if np.median(ext) > 0 else float(ext.max() or 1.0)
-    origin = lo.min(axis=0)
+        ext = row_max(hi - lo)
+        med = float(np.median(ext))
+        cell_size = med if med > 0 else float(ext.max() or 1.0)
+    origin = column_min(lo)
     ilo = np.floor((lo - origin) / cell_size).astype(np.int64)
     ihi = np.floor((hi - origin) / cell_size).astype(np.int64)
-    dims = ihi.max(axis=0) + 1
+    dims = column_max(ihi) + 1
     act = None
     faces = None                                    # the faces listed in the grid (None: all)
     if active is not None:
@@ -816,6 +812,8 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
         cell, tri, start = cell[keep], tri[keep], start[keep]
     order = _stable_order(cell, int(np.prod(dims)))
     cell, tri, start = cell[order], tri[order], start[order]
+    lo_c = [np.ascontiguousarray(lo[:, a]) for a in range(3)]      # the boxes by axis
+    hi_c = [np.ascontiguousarray(hi[:, a]) for a in range(3)]
 
     def one_block(b):
         """The intersecting pairs homed in the cells of entries ``b[0]:b[1]``."""
@@ -832,10 +830,12 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
             for c in range(3):
                 share |= Fi[:, a] == Fj[:, c]
         i, j = i[~share], j[~share]
-        # then drop pairs whose boxes do not overlap in world units
-        ok = np.maximum(lo[i], lo[j]) <= np.minimum(hi[i], hi[j])
-        overlap = ok[:, 0] & ok[:, 1] & ok[:, 2]
-        i, j = i[overlap], j[overlap]
+        # then drop pairs whose boxes do not overlap in world units, one axis at a time on
+        # the pairs the axes before left (at 68k faces 14 ms instead of 35 ms for the 266k
+        # pairs, the same pairs in the same order)
+        for a in range(3):
+            keep = np.maximum(lo_c[a][i], lo_c[a][j]) <= np.minimum(hi_c[a][i], hi_c[a][j])
+            i, j = i[keep], j[keep]
         out = [np.zeros((0, 2), dtype=np.int64)]
         for s in range(0, len(i), chunk):
             ii, jj = i[s:s + chunk], j[s:s + chunk]
@@ -966,7 +966,7 @@ def untangle(V, F, V_safe=None, halvings: int = 4, smoothing_rounds: int = 20,
         return region | hit
 
     def retest(V):
-        return intersecting_pairs(V, F, active=moved[F].any(axis=1))
+        return intersecting_pairs(V, F, active=row_any(moved[F]))
 
     rounds = [("halve", int(halvings))] if V_safe is not None else []
     if V_safe is not None:

@@ -34,6 +34,7 @@ from scipy.spatial import cKDTree
 from .capture import Camera, project_points
 from .mesh import _as_F, _as_V, edges, face_areas, face_normals, self_intersections
 from .visibility import render, render_depth
+from .rowops import row_norms
 
 __all__ = [
     "MetricsError", "closest_points_on_mesh", "point_mesh_distance", "points_near_mesh",
@@ -552,7 +553,7 @@ def correspondence_drift(V_track_t, binding: Binding, V_gt_t, F_gt) -> np.ndarra
     (n,) float64
         Drift per tracked vertex, world units.
     """
-    return np.linalg.norm(_drift_vectors(V_track_t, binding, V_gt_t, F_gt)[0], axis=1)
+    return row_norms(_drift_vectors(V_track_t, binding, V_gt_t, F_gt)[0])
 
 
 def _drift_vectors(V_track_t, binding: Binding, V_gt_t, F_gt):
@@ -593,13 +594,13 @@ def drift_components(V_track_t, binding: Binding, V_gt_t, F_gt) -> tuple[np.ndar
     d, V_gt_t, F_gt = _drift_vectors(V_track_t, binding, V_gt_t, F_gt)
     tri = V_gt_t[F_gt[binding.face]]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    ln = np.linalg.norm(n, axis=1)
+    ln = row_norms(n)
     if np.any(ln == 0):
         raise MetricsError(f"{int(np.sum(ln == 0))} bound ground-truth faces are degenerate at "
                            "this frame (no normal to split the drift on)")
     n /= ln[:, None]
     dn = np.einsum("ij,ij->i", d, n)
-    along = np.linalg.norm(d - dn[:, None] * n, axis=1)
+    along = row_norms(d - dn[:, None] * n)
     return np.abs(dn), along
 
 
@@ -868,7 +869,7 @@ def texture_error(V_t, V_t1, F, rig: Sequence[Camera], images_t, images_t1, *,
         raise MetricsError(f"frame t images have different channel counts {sorted(nch)}")
     # visibility at t, once per camera
     E = edges(F)
-    mel = float(np.linalg.norm(V_t[E[:, 1]] - V_t[E[:, 0]], axis=1).mean())
+    mel = float(row_norms(V_t[E[:, 1]] - V_t[E[:, 0]]).mean())
     depth_t = [render_depth(V_t, F, c) for c in cams]
     n_t = face_normals(V_t, F)
     total_se, total_n, unseen = 0.0, 0, 0
@@ -906,7 +907,7 @@ def texture_error(V_t, V_t1, F, rig: Sequence[Camera], images_t, images_t1, *,
             tol = tolerance * mel + z[k] / min(cj.fx, cj.fy)
             ok = z[k] <= depth_t[j][py, px] + tol
             to_cam = cj.center - Y[k]
-            cos = np.einsum("ij,ij->i", nrm[k], to_cam) / np.linalg.norm(to_cam, axis=1)
+            cos = np.einsum("ij,ij->i", nrm[k], to_cam) / row_norms(to_cam)
             ok &= cos > min_cos
             k, cos = k[ok], cos[ok]
             if k.size == 0:

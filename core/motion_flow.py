@@ -93,6 +93,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from .rowops import row_norms
+
 __all__ = ["motion_flow", "hull_support", "point_spacing", "point_normals", "MotionFlowError"]
 
 
@@ -402,7 +404,7 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
     a rotation about its centre, so a sphere is a poor example):
 
     >>> rng = np.random.default_rng(0)
-    >>> U = rng.normal(size=(3000, 3)); U /= np.linalg.norm(U, axis=1, keepdims=True)
+    >>> U = rng.normal(size=(3000, 3)); U /= row_norms(U, keepdims=True)
     >>> X = U * [1.0, 0.6, 0.4]
     >>> s, e, info = motion_flow(X, X + [0.0, 0.03, 0.03])
     >>> bool(np.allclose((e - s).mean(axis=0), [0, 0.03, 0.03], atol=0.005))

@@ -46,6 +46,7 @@ from scipy.spatial import cKDTree
 
 from .mesh import untangle
 from .threads import worker_count
+from .rowops import row_norms
 
 __all__ = ["target_edge_length", "edge_length_cv", "isotropic_remesh", "closest_points_on_mesh"]
 
@@ -119,7 +120,7 @@ def edge_length_cv(V, F) -> float:
     a, b = F.ravel(), np.roll(F, -1, axis=1).ravel()
     n = np.int64(len(V))
     key = np.unique(np.minimum(a, b) * n + np.maximum(a, b))   # each edge once (1-D, fast)
-    L = np.linalg.norm(V[key // n] - V[key % n], axis=1)
+    L = row_norms(V[key // n] - V[key % n])
     return float(L.std() / L.mean())
 
 
@@ -208,7 +209,7 @@ def closest_points_on_mesh(P, V, F, k: int = 16) -> np.ndarray:
 def _split_long(V, F, hi: float, max_rounds: int = 8):
     for _ in range(max_rounds):
         E, inv, _, _, _ = _edges(F)
-        L = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
+        L = row_norms(V[E[:, 0]] - V[E[:, 1]])
         split = L > hi
         if not split.any():
             break
@@ -233,8 +234,8 @@ def _split_long(V, F, hi: float, max_rounds: int = 8):
             a, b, c = (F[f2, (k + j) % 3] for j in range(3))
             mab, mbc = M[f2, k], M[f2, (k + 1) % 3]
             out.append(np.stack([mab, b, mbc], 1))
-            d1 = np.linalg.norm(V[a] - V[mbc], axis=1)
-            d2 = np.linalg.norm(V[mab] - V[c], axis=1)
+            d1 = row_norms(V[a] - V[mbc])
+            d2 = row_norms(V[mab] - V[c])
             use1 = d1 <= d2
             out.append(np.where(use1[:, None], np.stack([a, mab, mbc], 1), np.stack([a, mab, c], 1)))
             out.append(np.where(use1[:, None], np.stack([a, mbc, c], 1), np.stack([mab, mbc, c], 1)))
@@ -300,7 +301,7 @@ def _collapse_checks(V, F, A, VF, a, b, c, d, val, lo, hi, cos_fold):
     # no new edge longer than hi
     R = (A[a] + A[b]).tocoo()
     w = R.col
-    far = np.linalg.norm(p[R.row] - V[w], axis=1)
+    far = row_norms(p[R.row] - V[w])
     far[(w == a[R.row]) | (w == b[R.row])] = 0
     longest = np.zeros(len(a))
     np.maximum.at(longest, R.row, far)
@@ -317,8 +318,8 @@ def _collapse_checks(V, F, A, VF, a, b, c, d, val, lo, hi, cos_fold):
     n0 = np.cross(P0[:, 1] - P0[:, 0], P0[:, 2] - P0[:, 0])
     n1 = np.cross(P1[:, 1] - P1[:, 0], P1[:, 2] - P1[:, 0])
     tiny = 1e-12 * lo * lo
-    a0 = np.linalg.norm(n0, axis=1)
-    a1 = np.linalg.norm(n1, axis=1)
+    a0 = row_norms(n0)
+    a1 = row_norms(n1)
     # a degenerate old face has no normal: compare with the edge's (area-weighted) normal
     ref = _unit(n0)
     degenerate = a0 <= tiny
@@ -344,7 +345,7 @@ def _collapse_short(V, F, lo: float, hi: float, max_rounds: int = 30, cos_fold: 
     n = len(V)
     for _ in range(max_rounds):
         E, inv, hp, keys, _ = _edges(F, n)
-        L = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
+        L = row_norms(V[E[:, 0]] - V[E[:, 1]])
         cand = np.nonzero(L < lo)[0]
         if len(failed):
             cand = cand[~np.isin(keys[cand], failed)]
@@ -479,7 +480,7 @@ def isotropic_remesh(V, F, target_vertices: int | None = None, edge_length: floa
         raise ValueError(f"need V (n, 3) and F (m, 3), got {V.shape} and {F.shape}")
     V, F = _compact(V, F)
     cv0 = edge_length_cv(V, F)
-    area = 0.5 * np.linalg.norm(_face_normals(V, F), axis=1).sum()
+    area = 0.5 * row_norms(_face_normals(V, F)).sum()
     if target_vertices is not None:
         if int(target_vertices) < 8:
             raise ValueError(f"target_vertices must be at least 8, got {target_vertices}")

@@ -93,6 +93,7 @@ from scipy.sparse.csgraph import connected_components
 from .capture import Camera
 from .mesh import _as_F, _as_V, edge_faces, vertex_normals
 from .visibility import pixel_coordinates, render
+from .rowops import row_norms
 
 __all__ = ["TextureError", "uv_atlas", "rasterize_uv", "bake_texture", "sample_texture",
            "uv_face_areas", "UNSEEN", "SEEN", "OUTSIDE"]
@@ -330,7 +331,7 @@ def uv_atlas(V, F, size: int = 1024, margin: int = 2, smooth_iterations: int = 4
         raise TextureError(f"uv_atlas: size must be >= 8 and margin >= 0, got {size}, {margin}")
     corners = V[F]                                               # (m, 3, 3)
     cr = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    dbl = np.linalg.norm(cr, axis=1)
+    dbl = row_norms(cr)
     total = 0.5 * dbl.sum()
     degenerate = dbl <= 1e-12 * max(total, 1e-300) * 2
     normals = np.where(degenerate[:, None], 0.0, cr / np.where(dbl > 0, dbl, 1.0)[:, None])
@@ -664,10 +665,10 @@ def bake_texture(V, F, uv, cameras: Sequence[Camera], images, size: int = 1024, 
     X = np.einsum("ki,kij->kj", bary, corners)
     vn = vertex_normals(V, F)
     nrm = np.einsum("ki,kij->kj", bary, vn[F[face]])
-    nl = np.linalg.norm(nrm, axis=1, keepdims=True)
+    nl = row_norms(nrm, keepdims=True)
     nrm = nrm / np.where(nl > 0, nl, 1.0)
     E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    mean_edge = float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean())
+    mean_edge = float(row_norms(V[E[:, 0]] - V[E[:, 1]]).mean())
 
     import cv2
 
@@ -677,7 +678,7 @@ def bake_texture(V, F, uv, cameras: Sequence[Camera], images, size: int = 1024, 
     for ci, cam in enumerate(cameras):
         # facing test first: only texels facing the camera are projected
         to_c = cam.center - X
-        cos_all = np.einsum("ij,ij->i", nrm, to_c) / np.linalg.norm(to_c, axis=1)
+        cos_all = np.einsum("ij,ij->i", nrm, to_c) / row_norms(to_c)
         cand = np.flatnonzero(cos_all >= min_cos)
         ds = depth_scale if depth_scale is not None else min(1.0, 640.0 / max(cam.width, cam.height))
         D, _ = render(V, F32, cam, ds, cull_backfaces, face_ids=False)
@@ -746,10 +747,10 @@ def bake_texture(V, F, uv, cameras: Sequence[Camera], images, size: int = 1024, 
         r, c = np.divmod(tf, size)
         pos = np.searchsorted(texel, iy[r, c].astype(np.int64) * size + ix[r, c])
         duv = d_uv[r, c]
-        a3 = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum()
+        a3 = 0.5 * row_norms(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])).sum()
         auv = np.abs(uv_face_areas(uv)).sum() * size * size
         world_per_texel = np.sqrt(a3 / max(auv, 1e-300))
-        same_patch = np.linalg.norm(X[us] - X[pos], axis=1) <= 3.0 * duv * world_per_texel
+        same_patch = row_norms(X[us] - X[pos]) <= 3.0 * duv * world_per_texel
         a = np.where(same_patch, np.clip(1.0 - duv / inpaint_radius, 0.0, 1.0), 0.0) \
             if inpaint_radius > 0 else np.zeros(us.size)
         colour[us] = a[:, None] * colour[pos] + (1.0 - a[:, None]) * colour[us]

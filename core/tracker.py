@@ -66,6 +66,7 @@ from .motion_flow import hull_support, motion_flow
 from .visibility import render_depths, visible_vertices
 from .threads import Prefetch, blas_threads, map_threads, run_beside
 from .visual_hull import HullError, visual_hull_mesh
+from .rowops import row_norms
 
 __all__ = ["TrackerSettings", "FrameResult", "TrackError", "initial_state", "track_frame",
            "track", "run", "flow_hull", "flow_support", "first_frame_textures"]
@@ -707,7 +708,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     V_t = state.V
     topology = state.mesh_topology()
     edges = topology.edges()
-    e = float(np.linalg.norm(V_t[edges[:, 1]] - V_t[edges[:, 0]], axis=1).mean())
+    e = float(row_norms(V_t[edges[:, 1]] - V_t[edges[:, 0]]).mean())
 
     def motion():
         """Steps 2 and 3: the flow lines of F_d (None when it is off), the springs (stiffer in

@@ -42,6 +42,7 @@ import numpy as np
 from .capture import Camera, project_points
 from .mesh import _as_F, _as_V, edge_faces, edges, vertex_adjacency
 from .threads import map_threads
+from .rowops import row_all, row_norms
 
 __all__ = ["render", "render_depth", "render_depths", "render_face_ids", "mesh_silhouette",
            "visible_vertices",
@@ -121,7 +122,7 @@ def render(V, F, camera: Camera, scale: float = 1.0, cull_backfaces: bool = Fals
     ids = np.full(H * W, -1, dtype=np.int32) if face_ids else None
     z = camera.depth(V)
     uv = pixel_coordinates(project_points(V, camera), camera, (H, W))
-    vok = (z > near) & np.isfinite(uv).all(axis=1)
+    vok = (z > near) & row_all(np.isfinite(uv))
     f0, f1, f2 = F[:, 0], F[:, 1], F[:, 2]
     fidx = np.flatnonzero(vok[f0] & vok[f1] & vok[f2])
     u, v = uv[:, 0], uv[:, 1]
@@ -245,7 +246,7 @@ def mesh_silhouette(V, F, camera: Camera, scale: float = 1.0, cull_backfaces: bo
 
 def _mean_edge_length(V, F, E=None):
     E = edges(F) if E is None else E
-    return float(np.linalg.norm(V[E[:, 1]] - V[E[:, 0]], axis=1).mean()) if len(E) else 0.0
+    return float(row_norms(V[E[:, 1]] - V[E[:, 0]]).mean()) if len(E) else 0.0
 
 
 def _vertex_normals(V, F):
@@ -338,7 +339,7 @@ def visible_vertices(V, F, cameras: Sequence[Camera], depth_maps=None, tolerance
         occluded = ~ok                 # behind another part of the mesh
         if min_cos is not None:
             to_cam = cam.center - V[idx]
-            cos = np.einsum("ij,ij->i", normals[idx], to_cam) / np.linalg.norm(to_cam, axis=1)
+            cos = np.einsum("ij,ij->i", normals[idx], to_cam) / row_norms(to_cam)
             facing = cos >= min_cos
             ok &= facing
             occluded &= facing         # a back face is hidden by its own side, not occluded

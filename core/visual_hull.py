@@ -53,6 +53,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .capture import Camera, Rig
 from .marching_cubes import marching_tetrahedra
+from .rowops import row_all, row_norms
 
 __all__ = ["HullError", "HullVolume", "silhouette_distance", "hull_bounds", "visual_hull",
            "hull_mesh", "visual_hull_mesh"]
@@ -233,7 +234,7 @@ class _Views:
         for j, cam in enumerate(self.rig):
             uv = cam.project(X)
             zj = cam.depth(X)
-            ok = (zj > 0) & np.isfinite(uv).all(1)
+            ok = (zj > 0) & row_all(np.isfinite(uv))
             ok &= (uv[:, 0] >= -0.5) & (uv[:, 0] <= cam.width - 0.5)
             ok &= (uv[:, 1] >= -0.5) & (uv[:, 1] <= cam.height - 0.5)
             D, (x0, y0) = self.dist[j]
@@ -407,7 +408,7 @@ def _coarse_box(views: _Views, lo, hi, k: int, rig: Rig, frame):
     # Every camera must see some of what survives.
     for j, cam in enumerate(rig):
         uv = cam.project(X[keep])
-        ok = np.isfinite(uv).all(1) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= cam.width - 0.5) \
+        ok = row_all(np.isfinite(uv)) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= cam.width - 0.5) \
             & (uv[:, 1] >= -0.5) & (uv[:, 1] <= cam.height - 0.5)
         if not ok.any():
             raise HullError(f"{_where(cam, frame)} sees nothing: the hull's volume projects "
@@ -575,7 +576,7 @@ def hull_mesh(volume: HullVolume, min_component: float = 0.01):
     if len(F) == 0:
         raise HullError("empty visual hull: nothing to mesh")
     lab = _components(F, len(V))
-    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    area = 0.5 * row_norms(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]))
     comp_area = np.bincount(lab[F[:, 0]], weights=area, minlength=lab.max() + 1)
     keep_c = comp_area >= min_component * comp_area.sum()
     F = F[keep_c[lab[F[:, 0]]]]

@@ -59,7 +59,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..capture import Camera
-from ..mesh import row_norms
+from ..rowops import row_norms
 
 __all__ = ["View", "Frame", "ForceWeights", "ForceNormalizer", "normalize_max", "total_force",
            "FORCE_NAMES", "ForceInputError"]

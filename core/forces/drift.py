@@ -45,6 +45,7 @@ from scipy.spatial import cKDTree
 
 from ..threads import map_threads, worker_count
 from . import ForceInputError
+from ..rowops import row_min, row_norms, row_sq
 
 __all__ = ["FlowLines", "nearest_points_on_segments", "line_potential", "nearest_lines", "drift_force",
            "drift_energy", "NEAREST_SAMPLES"]
@@ -86,11 +87,11 @@ def line_potential(q, s, e, form: str = "end"):
     before = np.einsum("ij,ij->i", q - s, u) < 0            # unclipped parameter < 0
     qp = q - p
     if form == "paper":
-        E = np.sum((s - p) ** 2, 1) - np.sum(qp ** 2, 1)
+        E = row_sq(s - p) - row_sq(qp)
         inside = (t < 1) & ~before & (uu > 0)
         grad = -2.0 * qp + 2.0 * (p - s) * inside[:, None]
     else:
-        E = -np.sum((e - p) ** 2, 1) - np.sum(qp ** 2, 1)
+        E = -row_sq(e - p) - row_sq(qp)
         grad = np.where(before[:, None], 2.0 * (s - q), 2.0 * (e - q))
         # a degenerate line (s == e) is a point attractor either way
     return E, grad
@@ -125,7 +126,7 @@ class FlowLines:
             raise ForceInputError("flow lines contain NaN or inf")
         self.starts, self.ends = s, e
         h = _default_spacing(s) if spacing is None else float(spacing)
-        L = np.linalg.norm(e - s, axis=1)
+        L = row_norms(e - s)
         m = np.ceil(L / h).astype(np.int64) + 1             # samples per line, ends included
         line = np.repeat(np.arange(len(s)), m)
         first = np.concatenate([[0], np.cumsum(m)[:-1]])
@@ -168,7 +169,7 @@ class FlowLines:
         todo = None                     # points to search (None: every point)
         if held is not None and held[0].shape == q.shape and held[3] == kk:
             q0, lines, margin = held[:3]
-            todo = np.flatnonzero(~((margin > 0) & (np.sum((q - q0) ** 2, 1) < margin * margin)))
+            todo = np.flatnonzero(~((margin > 0) & (row_sq(q - q0) < margin * margin)))
         sub = q if todo is None else q[todo]
         n_blocks = min(worker_count(), max(1, len(sub) // _MIN_BLOCK))
         if n_blocks <= 1:
@@ -196,12 +197,12 @@ class FlowLines:
         qq = np.repeat(q, kk, axis=0)
         c = cand.ravel()
         p, _ = nearest_points_on_segments(qq, self.starts[c], self.ends[c])
-        d2 = np.sum((qq - p) ** 2, 1).reshape(len(q), kk)
+        d2 = row_sq(qq - p).reshape(len(q), kk)
         rows = np.arange(len(q))
         best = np.argmin(d2, axis=1)
         lines = cand[rows, best]
         d1 = np.sqrt(d2[rows, best])
-        other = np.where(cand == lines[:, None], np.inf, d2).min(axis=1)
+        other = row_min(np.where(cand == lines[:, None], np.inf, d2))
         d_other = np.minimum(np.sqrt(other), dk[:, -1] - 0.5 * self.sample_gap)
         # a hair below half the gap, so that rounding in the distances cannot flip a tie
         return lines, 0.5 * (d_other - d1) * (1.0 - 1e-9) - 1e-12
@@ -273,7 +274,7 @@ def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None
             nrm = np.asarray(normals, np.float64)
             gn = np.einsum("ij,ij->i", g, nrm)[:, None] * nrm
             g = g - gn
-        d = 0.5 * np.linalg.norm(g, axis=1)
+        d = 0.5 * row_norms(g)
         with np.errstate(divide="ignore", invalid="ignore"):
             f = np.where(d > dead_zone, 1.0 - dead_zone / d, 0.0)
         g = g * f[:, None]

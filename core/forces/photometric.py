@@ -95,6 +95,7 @@ import numpy as np
 
 from ..threads import map_threads, worker_count
 from . import ForceInputError, View
+from ..rowops import row_all, row_any, row_norms
 
 __all__ = ["TextureStats", "tangent_frames", "patch_offsets", "sample_patches",
            "reference_textures", "photometric_energy", "photometric_force", "prepare_view"]
@@ -161,7 +162,7 @@ def tangent_frames(normals):
     a[~use_y, 0] = 1.0
     a[use_y, 1] = 1.0
     t1 = np.cross(N, a)
-    t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-300)
+    t1 /= np.maximum(row_norms(t1, keepdims=True), 1e-300)
     t2 = np.cross(N, t1)
     return t1, t2
 
@@ -270,12 +271,12 @@ def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
     inside = front & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
     u[~inside] = -10.0
     v[~inside] = -10.0
-    ok = inside.reshape(k, m * s).all(1)
+    ok = row_all(inside.reshape(k, m * s))
     val = _remap(view.image, u, v)
     tex = val.reshape(k, m, s, 3)
     centred = tex - tex.mean(axis=2, keepdims=True)
     contrast = np.sqrt(np.mean(centred * centred, axis=(2, 3)))          # (k, m)
-    ok &= (contrast >= np.float32(MIN_CONTRAST)).all(1)
+    ok &= row_all(contrast >= np.float32(MIN_CONTRAST))
     if normalize == "zncc":
         rms = np.sqrt(contrast[:, :, None, None] ** 2 + np.float32(_EPS ** 2))
         tex = centred / rms
@@ -298,7 +299,7 @@ def _counted(V, normals, view: View, visible_c, min_cos):
     idx = np.flatnonzero(visible_c)
     if min_cos is not None and len(idx):
         to_cam = view.camera.center - V[idx]
-        cos = np.einsum("ij,ij->i", np.asarray(normals)[idx], to_cam) / np.linalg.norm(to_cam, axis=1)
+        cos = np.einsum("ij,ij->i", np.asarray(normals)[idx], to_cam) / row_norms(to_cam)
         idx = idx[cos >= min_cos]
     return idx
 
@@ -476,7 +477,7 @@ def _patch_values_and_jacobian(V, frames, view: View, idx, spacing, size, normal
     inside &= front[:, None]
     u[~inside] = -10.0
     v[~inside] = -10.0
-    ok = inside.all(1)
+    ok = row_all(inside)
     val = _remap(img, u.ravel(), v.ravel()).reshape(k, s, 9)
     if normalize == "zncc":
         # centre values and derivatives over the patch (the mean as one BLAS product)
@@ -637,7 +638,7 @@ def _normal_search(V, normals, views, visible, edge_length, reference, size, spa
     # the 2k + 1 offsets are sampled and summed only at the vertices that can have a search
     # or an E_e (with a reference, a vertex whose every camera failed still has the
     # reference's textures: its E_e is theirs, the same at every offset)
-    has = visible.any(axis=1)
+    has = row_any(visible)
     if ref_count is not None:
         has |= ref_count >= 2
     sub = np.flatnonzero(has)

@@ -28,6 +28,7 @@ from scipy.spatial import cKDTree
 
 from ..mesh import ring_neighbourhood
 from . import ForceInputError
+from ..rowops import row_norms
 
 __all__ = ["shortest_incident_edge", "ring_neighbourhood", "repulsive_force"]
 
@@ -36,7 +37,7 @@ def shortest_incident_edge(V, edges_) -> np.ndarray:
     """``l_min(v)`` (n,): the length of each vertex's shortest incident edge (inf if none)."""
     V = np.asarray(V, np.float64)
     E = np.asarray(edges_, np.int64)
-    L = np.linalg.norm(V[E[:, 1]] - V[E[:, 0]], axis=1)
+    L = row_norms(V[E[:, 1]] - V[E[:, 0]])
     out = np.full(len(V), np.inf)
     np.minimum.at(out, E[:, 0], L)
     np.minimum.at(out, E[:, 1], L)
@@ -96,7 +97,7 @@ def repulsive_force(V, empty, edges_, neighbourhood: sp.csr_matrix | None = None
     a, b = idx[P[:, 0]], idx[P[:, 1]]
     a, b = np.r_[a, b], np.r_[b, a]                          # ordered pairs (v, v')
     d = V[b] - V[a]
-    dist = np.linalg.norm(d, axis=1)
+    dist = row_norms(d)
     keep = (dist < lmin[a]) & (dist > 0)
     a, b, d, dist = a[keep], b[keep], d[keep], dist[keep]
     R = neighbourhood if neighbourhood is not None else ring_neighbourhood(edges_, n, rings)

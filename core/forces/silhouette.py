@@ -31,6 +31,7 @@ import numpy as np
 from ..capture import undistort_points
 from ..threads import map_threads
 from . import ForceInputError, View
+from ..rowops import row_norms
 
 __all__ = ["silhouette_force", "silhouette_offsets"]
 
@@ -58,7 +59,7 @@ def silhouette_offsets(V, view: View, idx, tolerance: float = 0.75):
     near, dist = view.contour_at(px, py)
     inside = view.mask[py, px]
     w = near - uv
-    L = np.linalg.norm(w, axis=1)
+    L = row_norms(w)
     ok &= np.isfinite(L) & (dist > tolerance)
     with np.errstate(invalid="ignore", divide="ignore"):
         unit = np.where(L[:, None] > 0, w / L[:, None], 0.0)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import ForceInputError
+from ..rowops import row_norms
 
 __all__ = ["Springs", "springs_for_mesh", "smoothness_force", "spring_energy", "scale_free_rest"]
 
@@ -119,7 +120,7 @@ def springs_for_mesh(V, F, k_structural: float = 1.0, k_flex: float = 0.5, rest_
     X = flex_springs(F).astype(np.int64)
     X = X[X[:, 0] != X[:, 1]]
     pairs = np.vstack([S, X])
-    rest = np.linalg.norm(V[pairs[:, 1]] - V[pairs[:, 0]], axis=1)
+    rest = row_norms(V[pairs[:, 1]] - V[pairs[:, 0]])
     k = np.concatenate([np.full(len(S), float(k_structural)), np.full(len(X), float(k_flex))])
     is_flex = np.concatenate([np.zeros(len(S), bool), np.ones(len(X), bool)])
     return Springs(pairs, rest, k, is_flex)
@@ -167,7 +168,7 @@ def smoothness_force(V, springs: Springs, velocity=None, damping=0.0,
 def spring_energy(V, springs: Springs) -> float:
     """``sum_j k_j (L_j - l_j)^2 / 2`` (the potential whose negative gradient is the spring part)."""
     V = np.asarray(V, np.float64)
-    L = np.linalg.norm(V[springs.pairs[:, 1]] - V[springs.pairs[:, 0]], axis=1)
+    L = row_norms(V[springs.pairs[:, 1]] - V[springs.pairs[:, 0]])
     return float(0.5 * np.sum(springs.k * (L - springs.rest) ** 2))
 
 
@@ -183,6 +184,6 @@ def scale_free_rest(V, springs: Springs) -> float:
     V = np.asarray(V, np.float64)
     s = ~springs.is_flex
     P = springs.pairs[s]
-    L = np.linalg.norm(V[P[:, 1]] - V[P[:, 0]], axis=1)
+    L = row_norms(V[P[:, 1]] - V[P[:, 0]])
     r = float(springs.rest[s].mean()) if s.any() else 0.0
     return float(L.mean() / r) if r > 0 else 1.0

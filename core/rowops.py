@@ -1,0 +1,101 @@
+"""Reductions along the short axis of narrow arrays, such as (n, 3) points, done column by column.
+
+numpy reduces an (n, 3) array along either axis with an inner loop three elements long, which
+is several times slower than reducing its columns: at 35,000 points, ``np.linalg.norm(x,
+axis=1)`` took 0.87 ms against 0.15 ms summed by columns, ``(hi - lo).max(axis=1)`` on 68,000
+faces 3.3 against 0.19 ms, and ``lo.min(axis=0)`` 2.4 against 0.13 ms (one thread, AMD EPYC
+host, numpy 1.26). The tracker makes thousands of these calls per frame, most of them on the
+main thread.
+
+Each function gives the same values as the numpy call it replaces, bit for bit. Minima,
+maxima and logical reductions are exact whatever the order. ``np.add.reduce`` along a row of
+up to seven elements adds them from left to right, ``((x0 + x1) + x2) ...``. Pairwise
+summation starts at eight, so the sums here fall back to numpy for wider rows.
+``tests/test_rowops.py`` checks all of this against numpy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: widest row summed column by column (numpy's pairwise summation starts at 8 elements)
+_MAX_SEQUENTIAL = 7
+
+
+def row_sq(x) -> np.ndarray:
+    """``np.sum(x * x, axis=1)`` of a 2-D array, bit for bit."""
+    x = np.asarray(x)
+    if x.ndim != 2 or x.shape[1] > _MAX_SEQUENTIAL or x.shape[1] == 0:
+        return np.add.reduce(x * x, axis=1)
+    c = x[:, 0]
+    s = c * c
+    for j in range(1, x.shape[1]):
+        c = x[:, j]
+        s += c * c
+    return s
+
+
+def row_norms(x, keepdims: bool = False) -> np.ndarray:
+    """``np.linalg.norm(x, axis=1)`` of a real 2-D array, bit for bit."""
+    n = np.sqrt(row_sq(x))
+    return n[:, None] if keepdims else n
+
+
+def row_max(x) -> np.ndarray:
+    """``x.max(axis=1)`` of a 2-D array with at least one column."""
+    x = np.asarray(x)
+    if x.ndim != 2 or x.shape[1] == 0:
+        return x.max(axis=1)
+    out = x[:, 0].copy()
+    for j in range(1, x.shape[1]):
+        np.maximum(out, x[:, j], out=out)
+    return out
+
+
+def row_min(x) -> np.ndarray:
+    """``x.min(axis=1)`` of a 2-D array with at least one column."""
+    x = np.asarray(x)
+    if x.ndim != 2 or x.shape[1] == 0:
+        return x.min(axis=1)
+    out = x[:, 0].copy()
+    for j in range(1, x.shape[1]):
+        np.minimum(out, x[:, j], out=out)
+    return out
+
+
+def row_all(b) -> np.ndarray:
+    """``b.all(axis=1)`` of a 2-D array."""
+    b = np.asarray(b)
+    if b.ndim != 2 or b.shape[1] == 0:
+        return b.all(axis=1)
+    out = b[:, 0].astype(bool)
+    for j in range(1, b.shape[1]):
+        out &= b[:, j].astype(bool, copy=False)
+    return out
+
+
+def row_any(b) -> np.ndarray:
+    """``b.any(axis=1)`` of a 2-D array."""
+    b = np.asarray(b)
+    if b.ndim != 2 or b.shape[1] == 0:
+        return b.any(axis=1)
+    out = b[:, 0].astype(bool)
+    for j in range(1, b.shape[1]):
+        out |= b[:, j].astype(bool, copy=False)
+    return out
+
+
+def column_min(x) -> np.ndarray:
+    """``x.min(axis=0)`` of a 2-D array with at least one row."""
+    x = np.asarray(x)
+    if x.ndim != 2 or len(x) == 0:
+        return x.min(axis=0)
+    return np.array([x[:, j].min() for j in range(x.shape[1])], dtype=x.dtype)
+
+
+def column_max(x) -> np.ndarray:
+    """``x.max(axis=0)`` of a 2-D array with at least one row."""
+    x = np.asarray(x)
+    if x.ndim != 2 or len(x) == 0:
+        return x.max(axis=0)
+    return np.array([x[:, j].max() for j in range(x.shape[1])], dtype=x.dtype)

@@ -1,0 +1,57 @@
+"""core.rowops gives numpy's own reductions bit for bit (the tracker's results depend on it)."""
+
+import numpy as np
+import pytest
+
+from elastic_mesh_capture.core import rowops as R
+
+
+def _wide_range(shape, dtype, seed):
+    """Values over many orders of magnitude and both signs, so that a different order of
+    addition would round differently somewhere."""
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal(shape) * np.exp(4.0 * rng.standard_normal(shape))
+    return x.astype(dtype)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("cols", [1, 2, 3, 4, 7, 8, 9])
+def test_row_sums_of_squares_and_norms_match_numpy_bit_for_bit(dtype, cols):
+    x = _wide_range((20_000, cols), dtype, cols)
+    assert np.array_equal(R.row_sq(x), np.sum(x ** 2, axis=1))
+    assert np.array_equal(R.row_norms(x), np.linalg.norm(x, axis=1))
+    assert np.array_equal(R.row_norms(x, keepdims=True), np.linalg.norm(x, axis=1, keepdims=True))
+    # strided input (a column slice of a wider array), as the callers pass
+    w = _wide_range((5_000, cols + 2), dtype, 100 + cols)[:, 1:cols + 1]
+    assert np.array_equal(R.row_sq(w), np.add.reduce(w * w, axis=1))
+
+
+def test_column_by_column_sums_are_not_pairwise_sums():
+    """The left-to-right order the module relies on is what numpy does for short rows: the
+    other grouping gives different bits on these values (so the test above can fail)."""
+    x = _wide_range((20_000, 3), np.float64, 7)
+    s = x * x
+    right = s[:, 0] + (s[:, 1] + s[:, 2])
+    assert not np.array_equal(right, np.add.reduce(s, axis=1))
+    assert np.array_equal((s[:, 0] + s[:, 1]) + s[:, 2], np.add.reduce(s, axis=1))
+
+
+def test_minima_maxima_and_logical_rows_match_numpy():
+    x = _wide_range((3_000, 3), np.float64, 1)
+    x[5, 1] = np.nan                              # NaN propagates as in numpy
+    i = np.random.default_rng(2).integers(-50, 50, (3_000, 3))
+    for a in (x, i):
+        assert np.array_equal(R.row_max(a), a.max(axis=1), equal_nan=a.dtype.kind == "f")
+        assert np.array_equal(R.row_min(a), a.min(axis=1), equal_nan=a.dtype.kind == "f")
+        assert np.array_equal(R.column_max(a), a.max(axis=0), equal_nan=a.dtype.kind == "f")
+        assert np.array_equal(R.column_min(a), a.min(axis=0), equal_nan=a.dtype.kind == "f")
+        assert R.column_min(a).dtype == a.min(axis=0).dtype
+    b = np.random.default_rng(3).random((3_000, 9)) > 0.1
+    assert np.array_equal(R.row_all(b), b.all(axis=1))
+    assert np.array_equal(R.row_any(b), b.any(axis=1))
+    assert np.array_equal(R.row_any(~b), (~b).any(axis=1))
+    assert R.row_all(b).sum() not in (0, len(b))      # both outcomes occur
+    # no columns or no rows: numpy's own answer (or its error)
+    assert np.array_equal(R.row_all(np.zeros((4, 0), bool)), np.ones(4, bool))
+    with pytest.raises(ValueError):
+        R.column_min(np.zeros((0, 3)))
