@@ -248,20 +248,23 @@ def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
     if h.ndim == 1:
         h = np.stack([h, np.zeros_like(h), np.zeros_like(h)], axis=1)   # (m, 3)
     k, m, s = len(idx), len(h), len(g)
-    # compose the samples in camera coordinates (float32): X = Q + h N + a T1 + b T2
+    # compose the samples in camera coordinates (float32): X = Q + h N + a T1 + b T2, one
+    # coordinate at a time (the same sums as broadcasting over (k, m, s, 3), whose inner loop
+    # three elements long took twice as long: 1.4 s of dome-lkB's frame 0)
     R = cam.R
     Qc = (q @ R.T + cam.t).astype(np.float32)
     Nc, T1c, T2c = ((x @ R.T).astype(np.float32) for x in (n, t1, t2))
-    base = (Qc[:, None, :] + h[None, :, 0, None] * Nc[:, None, :]
-            + h[None, :, 1, None] * T1c[:, None, :] + h[None, :, 2, None] * T2c[:, None, :])  # (k, m, 3)
-    tang = g[None, :, 0, None] * T1c[:, None, :] + g[None, :, 1, None] * T2c[:, None, :]  # (k, s, 3)
-    Xc = base[:, :, None, :] + tang[:, None, :, :]                    # (k, m, s, 3)
-    Xc = Xc.reshape(-1, 3)
-    z = Xc[:, 2]
+    X = []
+    for a in range(3):
+        base = (Qc[:, None, a] + h[None, :, 0] * Nc[:, None, a]
+                + h[None, :, 1] * T1c[:, None, a] + h[None, :, 2] * T2c[:, None, a])   # (k, m)
+        tang = g[None, :, 0] * T1c[:, None, a] + g[None, :, 1] * T2c[:, None, a]      # (k, s)
+        X.append((base[:, :, None] + tang[:, None, :]).ravel())                      # (k m s,)
+    z = X[2]
     front = z > 1e-9
     with np.errstate(divide="ignore", invalid="ignore"):
-        x = Xc[:, 0] / z
-        y = Xc[:, 1] / z
+        x = X[0] / z
+        y = X[1] / z
     if cam.has_distortion:
         x, y = _distort(x.astype(np.float64), y.astype(np.float64), cam.dist)
     K = cam.K
@@ -273,14 +276,25 @@ def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
     v[~inside] = -10.0
     ok = row_all(inside.reshape(k, m * s))
     val = _remap(view.image, u, v)
-    tex = val.reshape(k, m, s, 3)
-    centred = tex - tex.mean(axis=2, keepdims=True)
+    tex = val.reshape(k * m, s, 3)
+    centred = (tex - _sample_mean(tex)[:, None, :]).reshape(k, m, s, 3)
     contrast = np.sqrt(np.mean(centred * centred, axis=(2, 3)))          # (k, m)
     ok &= row_all(contrast >= np.float32(MIN_CONTRAST))
     if normalize == "zncc":
         rms = np.sqrt(contrast[:, :, None, None] ** 2 + np.float32(_EPS ** 2))
         tex = centred / rms
     return tex.reshape(k, m, s * 3).astype(np.float32, copy=False), ok
+
+
+def _sample_mean(tex):
+    """``tex.mean(axis=1)`` of (n, s, 3) float32 patches, bit for bit: numpy adds the ``s``
+    samples from first to last and divides by ``s``, and so does this, a sample at a time
+    (14 ms against 28 ms at 25 offsets of 6,000 vertices, ad hoc)."""
+    acc = tex[:, 0, :].copy()
+    for j in range(1, tex.shape[1]):
+        acc += tex[:, j, :]
+    acc /= np.float32(tex.shape[1])
+    return acc
 
 
 def _visibility_matrix(visible, V, views) -> np.ndarray:
