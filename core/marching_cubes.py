@@ -22,6 +22,8 @@ import itertools
 
 import numpy as np
 
+from .rowops import cross3
+
 __all__ = ["marching_tetrahedra"]
 
 # The 6 tetrahedra of a unit cube: monotone lattice paths (0,0,0) -> (1,1,1), one per axis order.
@@ -66,7 +68,7 @@ def _build_table():
         direction = ref[out].mean(0) - ref[ins].mean(0)
         for k, tri in enumerate(tris):
             P = np.array([(ref[p] + ref[q]) / 2 for p, q in tri])
-            n = np.cross(P[1] - P[0], P[2] - P[0])
+            n = cross3(P[1] - P[0], P[2] - P[0])
             if n @ direction < 0:
                 tri = [tri[0], tri[2], tri[1]]
             table[case, k] = [_PAIR_INDEX[e] for e in tri]

@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from .rowops import column_max, column_min, row_any, row_max, row_norms
+from .rowops import column_max, column_min, cross3, row_any, row_max, row_norms
 from .threads import map_threads, worker_count
 
 __all__ = [
@@ -338,7 +338,7 @@ class MeshTopology:
 # -- geometry --------------------------------------------------------------------------------
 def _face_cross(V, F):
     a = V[F[:, 0]]
-    return np.cross(V[F[:, 1]] - a, V[F[:, 2]] - a)
+    return cross3(V[F[:, 1]] - a, V[F[:, 2]] - a)
 
 
 def face_cross(V, F) -> np.ndarray:
@@ -395,7 +395,7 @@ def mesh_volume(V, F) -> float:
     V = _as_V(V)
     F = _as_F(F, len(V))
     a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    return float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
+    return float(np.einsum("ij,ij->", a, cross3(b, c)) / 6.0)
 
 
 def bounding_box(V):
@@ -639,7 +639,7 @@ def _home_pairs(cell_ids, tri_ids, tags):
 
 def _orient(a, b, c, d):
     """Signed volume (times 6) of tetrahedra (a, b, c, d), rows."""
-    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a)
+    return np.einsum("ij,ij->i", cross3(b - a, c - a), d - a)
 
 
 def _segments_hit_triangles(p, q, a, b, c):
@@ -669,9 +669,9 @@ def _tri_tri_intersect(A, B):
     their intersection segment lie on their edges). A plane-side rejection (Moller 1997) runs
     first. Exactly coplanar pairs are reported as not intersecting.
     """
-    nA = np.cross(A[:, 1] - A[:, 0], A[:, 2] - A[:, 0])
+    nA = cross3(A[:, 1] - A[:, 0], A[:, 2] - A[:, 0])
     dB = np.einsum("ij,ikj->ik", nA, B - A[:, :1])      # B's vertices vs A's plane
-    nB = np.cross(B[:, 1] - B[:, 0], B[:, 2] - B[:, 0])
+    nB = cross3(B[:, 1] - B[:, 0], B[:, 2] - B[:, 0])
     dA = np.einsum("ij,ikj->ik", nB, A - B[:, :1])
     cand = ~(_one_side(dB) | _one_side(dA))
     hit = np.zeros(len(A), dtype=bool)

@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 from .capture import Camera, project_points
 from .mesh import _as_F, _as_V, edges, face_areas, face_normals, self_intersections
 from .visibility import render, render_depth
-from .rowops import row_norms
+from .rowops import cross3, row_norms
 
 __all__ = [
     "MetricsError", "closest_points_on_mesh", "point_mesh_distance", "points_near_mesh",
@@ -593,7 +593,7 @@ def drift_components(V_track_t, binding: Binding, V_gt_t, F_gt) -> tuple[np.ndar
     """
     d, V_gt_t, F_gt = _drift_vectors(V_track_t, binding, V_gt_t, F_gt)
     tri = V_gt_t[F_gt[binding.face]]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n = cross3(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     ln = row_norms(n)
     if np.any(ln == 0):
         raise MetricsError(f"{int(np.sum(ln == 0))} bound ground-truth faces are degenerate at "
@@ -767,12 +767,12 @@ def _pixel_surface_barycentrics(V, F, faces, uv, camera: Camera):
     d = camera.ray_directions(uv)
     T = V[F[faces]]
     e1, e2 = T[:, 1] - T[:, 0], T[:, 2] - T[:, 0]
-    p = np.cross(d, e2)
+    p = cross3(d, e2)
     det = np.einsum("ij,ij->i", e1, p)
     det = np.where(np.abs(det) > 1e-300, det, 1e-300)
     tv = O - T[:, 0]
     b1 = np.einsum("ij,ij->i", tv, p) / det
-    qv = np.cross(tv, e1)
+    qv = cross3(tv, e1)
     b2 = np.einsum("ij,ij->i", d, qv) / det
     b = np.clip(np.stack([1.0 - b1 - b2, b1, b2], axis=1), 0.0, None)
     s = b.sum(axis=1, keepdims=True)

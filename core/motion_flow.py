@@ -93,7 +93,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .rowops import row_norms
+from .rowops import cross3, row_norms
 
 __all__ = ["motion_flow", "hull_support", "point_spacing", "point_normals", "MotionFlowError"]
 
@@ -475,7 +475,7 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
         if s_k >= rigid_sigma * h:
             pos, nrm, r, g, own, res = _matches((Xs - c0) / L, (Xc - c0) / L, owner, Yn, NY,
                                                 tree_yn, iy, tau_s / L, support, sup_s)
-            J = np.hstack([nrm, np.cross(pos, nrm)])
+            J = np.hstack([nrm, cross3(pos, nrm)])
             A = _accumulate(J, r, g, own, nx)
             inc = L * _solve_rigid(_diffuse(P, A, m), (Xs - c0) / L, damping)
             res *= L

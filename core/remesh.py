@@ -46,14 +46,14 @@ from scipy.spatial import cKDTree
 
 from .mesh import untangle
 from .threads import worker_count
-from .rowops import row_norms
+from .rowops import cross3, row_norms
 
 __all__ = ["target_edge_length", "edge_length_cv", "isotropic_remesh", "closest_points_on_mesh"]
 
 
 # -- small helpers ---------------------------------------------------------------------------
 def _face_normals(V, F):
-    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    return cross3(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
 
 
 def _unit(x):
@@ -315,8 +315,8 @@ def _collapse_checks(V, F, A, VF, a, b, c, d, val, lo, hi, cos_fold):
     P1 = P0.copy()
     hit = (tri == a[r, None]) | (tri == b[r, None])
     P1[hit] = np.repeat(p[r], hit.sum(1), axis=0)
-    n0 = np.cross(P0[:, 1] - P0[:, 0], P0[:, 2] - P0[:, 0])
-    n1 = np.cross(P1[:, 1] - P1[:, 0], P1[:, 2] - P1[:, 0])
+    n0 = cross3(P0[:, 1] - P0[:, 0], P0[:, 2] - P0[:, 0])
+    n1 = cross3(P1[:, 1] - P1[:, 0], P1[:, 2] - P1[:, 0])
     tiny = 1e-12 * lo * lo
     a0 = row_norms(n0)
     a1 = row_norms(n1)
@@ -400,10 +400,10 @@ def _flip_valence(V, F, max_rounds: int = 10, target: int = 6, min_gain: float =
         if len(idx) == 0:
             break
         a, b, c, d = a[idx], b[idx], c[idx], d[idx]
-        n_old1 = _unit(np.cross(V[b] - V[a], V[c] - V[a]))
-        n_old2 = _unit(np.cross(V[a] - V[b], V[d] - V[b]))
-        g1 = np.cross(V[d] - V[a], V[c] - V[a])
-        g2 = np.cross(V[b] - V[d], V[c] - V[d])
+        n_old1 = _unit(cross3(V[b] - V[a], V[c] - V[a]))
+        n_old2 = _unit(cross3(V[a] - V[b], V[d] - V[b]))
+        g1 = cross3(V[d] - V[a], V[c] - V[a])
+        g2 = cross3(V[b] - V[d], V[c] - V[d])
         n1, n2 = _unit(g1), _unit(g2)
         s = _unit(n_old1 + n_old2)
         geo = (np.einsum("ij,ij->i", n1, n2) > 0.5) & (np.einsum("ij,ij->i", n1, s) > 0.5) \

@@ -93,7 +93,7 @@ from scipy.sparse.csgraph import connected_components
 from .capture import Camera
 from .mesh import _as_F, _as_V, edge_faces, vertex_normals
 from .visibility import pixel_coordinates, render
-from .rowops import row_norms
+from .rowops import cross3, row_norms
 
 __all__ = ["TextureError", "uv_atlas", "rasterize_uv", "bake_texture", "sample_texture",
            "uv_face_areas", "UNSEEN", "SEEN", "OUTSIDE"]
@@ -253,9 +253,9 @@ def _components(faces: np.ndarray, nb: np.ndarray, key: np.ndarray, m: int) -> n
 def _basis(n: np.ndarray):
     """Orthonormal (e1, e2) with e1 x e2 = n (so projected CCW faces stay CCW)."""
     helper = np.array([0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    e1 = np.cross(helper, n)
+    e1 = cross3(helper, n)
     e1 /= np.linalg.norm(e1)
-    return e1, np.cross(n, e1)
+    return e1, cross3(n, e1)
 
 
 def _shelf_pack(w: np.ndarray, h: np.ndarray, width: float):
@@ -330,7 +330,7 @@ def uv_atlas(V, F, size: int = 1024, margin: int = 2, smooth_iterations: int = 4
     if size < 8 or margin < 0:
         raise TextureError(f"uv_atlas: size must be >= 8 and margin >= 0, got {size}, {margin}")
     corners = V[F]                                               # (m, 3, 3)
-    cr = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    cr = cross3(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     dbl = row_norms(cr)
     total = 0.5 * dbl.sum()
     degenerate = dbl <= 1e-12 * max(total, 1e-300) * 2
@@ -747,7 +747,7 @@ def bake_texture(V, F, uv, cameras: Sequence[Camera], images, size: int = 1024, 
         r, c = np.divmod(tf, size)
         pos = np.searchsorted(texel, iy[r, c].astype(np.int64) * size + ix[r, c])
         duv = d_uv[r, c]
-        a3 = 0.5 * row_norms(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])).sum()
+        a3 = 0.5 * row_norms(cross3(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])).sum()
         auv = np.abs(uv_face_areas(uv)).sum() * size * size
         world_per_texel = np.sqrt(a3 / max(auv, 1e-300))
         same_patch = row_norms(X[us] - X[pos]) <= 3.0 * duv * world_per_texel

@@ -42,7 +42,7 @@ import numpy as np
 from .capture import Camera, project_points
 from .mesh import _as_F, _as_V, edge_faces, edges, vertex_adjacency
 from .threads import map_threads
-from .rowops import row_all, row_norms
+from .rowops import cross3, row_all, row_norms
 
 __all__ = ["render", "render_depth", "render_depths", "render_face_ids", "mesh_silhouette",
            "visible_vertices",
@@ -365,7 +365,7 @@ def face_planes(V, F, cross=None):
     V = _as_V(V)
     F = _as_F(F, len(V))
     a = V[F[:, 0]]
-    fn = np.cross(V[F[:, 1]] - a, V[F[:, 2]] - a) if cross is None else cross
+    fn = cross3(V[F[:, 1]] - a, V[F[:, 2]] - a) if cross is None else cross
     return fn, np.einsum("ij,ij->i", fn, a)
 
 

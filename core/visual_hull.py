@@ -53,7 +53,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .capture import Camera, Rig
 from .marching_cubes import marching_tetrahedra
-from .rowops import row_all, row_norms
+from .rowops import cross3, row_all, row_norms
 
 __all__ = ["HullError", "HullVolume", "silhouette_distance", "hull_bounds", "visual_hull",
            "hull_mesh", "visual_hull_mesh"]
@@ -576,7 +576,7 @@ def hull_mesh(volume: HullVolume, min_component: float = 0.01):
     if len(F) == 0:
         raise HullError("empty visual hull: nothing to mesh")
     lab = _components(F, len(V))
-    area = 0.5 * row_norms(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]))
+    area = 0.5 * row_norms(cross3(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]))
     comp_area = np.bincount(lab[F[:, 0]], weights=area, minlength=lab.max() + 1)
     keep_c = comp_area >= min_component * comp_area.sum()
     F = F[keep_c[lab[F[:, 0]]]]

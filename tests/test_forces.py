@@ -436,6 +436,21 @@ def test_photometric_points_inward_from_inflated_sphere(scene, sphere3):
     assert E_ref[1] < E_ref[0]
 
 
+def test_sample_patches_with_the_callers_tangent_frames_gives_the_same_patches(scene, sphere3):
+    """The frames a caller makes once for all vertices (``frames=``) are the frames made per
+    call from the sampled rows: the same patches bit for bit, at one offset and at several."""
+    from elastic_mesh_capture.core.forces.photometric import sample_patches, tangent_frames
+    V, F = sphere3
+    N = vertex_normals(V, F)
+    idx = np.flatnonzero(visible_vertices(V, F, scene.cameras)[:, 2])
+    frames = tangent_frames(N)
+    for offsets in ((0.0,), np.linspace(-0.05, 0.05, 7), np.array([[0.0, 0.01, -0.02]])):
+        tex, ok = sample_patches(V, N, scene.views[2], idx, 0.02, 3, offsets)
+        tex_f, ok_f = sample_patches(V, N, scene.views[2], idx, 0.02, 3, offsets, frames=frames)
+        assert 0 < ok.sum() < len(idx)        # patches that pass as well as ones that fail
+        assert np.array_equal(ok, ok_f) and np.array_equal(tex, tex_f)
+
+
 def test_first_frame_textures_pull_a_slid_surface_back(scene, sphere3):
     """TrackerSettings.anchor_weight: a mesh that slid over the (still) sphere between the
     first frame and t agrees with its own textures of t wherever it sits, so Eq. (3) alone

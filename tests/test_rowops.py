@@ -55,3 +55,18 @@ def test_minima_maxima_and_logical_rows_match_numpy():
     assert np.array_equal(R.row_all(np.zeros((4, 0), bool)), np.ones(4, bool))
     with pytest.raises(ValueError):
         R.column_min(np.zeros((0, 3)))
+
+
+def test_cross_matches_numpy_bit_for_bit():
+    rng = np.random.default_rng(4)
+    a, b = _wide_range((10_000, 3), np.float64, 5), _wide_range((10_000, 3), np.float64, 6)
+    assert np.array_equal(R.cross3(a, b), np.cross(a, b))
+    # broadcasting one vector, other batch shapes, float32, integers
+    assert np.array_equal(R.cross3(a, b[0]), np.cross(a, b[0]))
+    assert np.array_equal(R.cross3(a[:, None, :], b[None, :4, :]), np.cross(a[:, None, :], b[None, :4, :]))
+    f = a.astype(np.float32)
+    assert np.array_equal(R.cross3(f, b), np.cross(f, b)) and R.cross3(f, b).dtype == np.float64
+    i, j = rng.integers(-9, 9, (50, 3)), rng.integers(-9, 9, (50, 3))
+    assert np.array_equal(R.cross3(i, j), np.cross(i, j))
+    # two-component vectors are numpy's business
+    assert np.array_equal(R.cross3(a[:, :2], b[:, :2]), np.cross(a[:, :2], b[:, :2]))

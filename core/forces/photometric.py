@@ -95,7 +95,7 @@ import numpy as np
 
 from ..threads import map_threads, worker_count
 from . import ForceInputError, View
-from ..rowops import row_all, row_any, row_norms
+from ..rowops import cross3, row_all, row_any, row_norms
 
 __all__ = ["TextureStats", "tangent_frames", "patch_offsets", "sample_patches",
            "reference_textures", "photometric_energy", "photometric_force", "prepare_view"]
@@ -161,9 +161,9 @@ def tangent_frames(normals):
     use_y = np.abs(N[:, 0]) > 0.9
     a[~use_y, 0] = 1.0
     a[use_y, 1] = 1.0
-    t1 = np.cross(N, a)
+    t1 = cross3(N, a)
     t1 /= np.maximum(row_norms(t1, keepdims=True), 1e-300)
-    t2 = np.cross(N, t1)
+    t2 = cross3(N, t1)
     return t1, t2
 
 
@@ -212,7 +212,7 @@ def _remap(image, u, v):
 
 
 def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
-                   normal_offsets=(0.0,), normalize: str = "zncc"):
+                   normal_offsets=(0.0,), normalize: str = "zncc", frames=None):
     """Texture vectors of vertices ``idx`` in one view.
 
     Parameters
@@ -229,6 +229,9 @@ def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
         World-unit offsets at which to sample the whole patch: along the normal (floats), or
         as ``(along n, along t1, along t2)`` rows (t1, t2 from :func:`tangent_frames`).
     normalize : {"zncc", "none"}
+    frames : (t1, t2), optional
+        :func:`tangent_frames` of all of ``normals``, when the caller samples several views
+        (the same frames as made here from the rows ``idx``).
 
     Returns
     -------
@@ -242,7 +245,7 @@ def sample_patches(V, normals, view: View, idx, spacing: float, size: int = 3,
     cam = view.camera
     q = np.asarray(V, np.float64)[idx]
     n = np.asarray(normals, np.float64)[idx]
-    t1, t2 = tangent_frames(n)
+    t1, t2 = tangent_frames(n) if frames is None else (frames[0][idx], frames[1][idx])
     g = (patch_offsets(size) * float(spacing)).astype(np.float32)      # (s, 2)
     h = np.asarray(normal_offsets, np.float32)
     if h.ndim == 1:
@@ -328,11 +331,14 @@ def _accumulate(V, normals, views, visible, spacing, size, offsets, normalize, m
     visible = _visibility_matrix(visible, V, views)
     n, m, D = len(V), len(offsets), 3 * size * size
 
+    frames = tangent_frames(normals)
+
     def one_view(c):
         idx = _counted(V, normals, views[c], visible[:, c], min_cos)
         if len(idx) == 0:
             return None
-        tex, ok = sample_patches(V, normals, views[c], idx, spacing, size, offsets, normalize)
+        tex, ok = sample_patches(V, normals, views[c], idx, spacing, size, offsets, normalize,
+                                 frames)
         return idx[ok], tex[ok]
 
     count = np.zeros(n)
@@ -611,12 +617,14 @@ def _search_cameras(V, normals, views, visible, spacing, size, groups, normalize
     ad hoc, both in one process, same result bit for bit; BENCHMARKS.md's issue-3 section
     times the whole frame 0)."""
     kept = np.array(visible, bool)
+    frames = tangent_frames(normals)
     for offsets in groups:
         def one_view(c, offsets=offsets):
             idx = np.flatnonzero(kept[:, c])
             if len(idx) == 0:
                 return idx
-            _, ok = sample_patches(V, normals, views[c], idx, spacing, size, offsets, normalize)
+            _, ok = sample_patches(V, normals, views[c], idx, spacing, size, offsets, normalize,
+                                   frames)
             return idx[~ok]
 
         for c, idx in enumerate(map_threads(one_view, range(len(views)))):
