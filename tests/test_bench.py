@@ -182,6 +182,32 @@ def test_speed_report_judges_each_vertex_count_against_its_target():
            "cores were busy" in md
 
 
+def test_repeated_speed_runs_are_merged_into_medians_over_every_frame():
+    def worker(secs, init, mem, deform, cpu):
+        return {"vertices": 14723, "cameras": 15, "resolution": [1024, 768], "frames": 4,
+                "initial_seconds": init, "seconds_per_frame": secs, "peak_memory_mb": mem,
+                "seconds_per_frame_median": float(np.median(secs)),
+                "frame_diagnostics": [{"stage_seconds": {"deform": d}, "cpu_seconds": c,
+                                       "read_ahead_seconds": 1.0} for d, c in zip(deform, cpu)]}
+
+    r = bench.merge_speed_runs([worker([5.2, 5.1, 4.8], 35.0, 1900.0, [3.0, 3.1, 2.9], [8, 8, 7]),
+                                worker([4.0, 4.4, 4.2], 33.0, 1950.0, [2.0, 2.2, 2.1], [6, 7, 6])])
+    assert r["seconds_per_frame_median"] == pytest.approx(4.6)      # of all six frames
+    assert r["seconds_per_frame_runs"] == [[5.2, 5.1, 4.8], [4.0, 4.4, 4.2]]
+    assert r["initial_seconds"] == pytest.approx(34.0) and r["peak_memory_mb"] == 1950.0
+    assert r["stage_seconds_median"]["deform"] == pytest.approx(2.55)
+    assert r["cpu_seconds_per_frame_median"] == pytest.approx(7.0)
+    assert "frame_diagnostics" not in r and r["runs"] == 2
+    r.update(requested_vertices=15000, target_seconds=3.0)
+    res = _results()
+    res["speed"] = {"runs": [r], "run": {"cores": 2}}
+    md = bench.build_report(res)
+    assert ("2 runs of 4 frames (a process per run, the vertex counts taking turns; a run's first "
+            "frame is the initial mesh): initial mesh 34.0 s (median; runs 35.0, 33.0), **4.6 s per "
+            "tracked frame** (median of the 6 tracked frames; run 1: 5.2, 5.1, 4.8; run 2: 4.0, "
+            "4.4, 4.2) -> **FAIL** (target <= 3 s); peak memory (the highest of the runs) 1950 MiB") in md
+
+
 def test_sensitivity_tracks_from_jittered_starts_and_reports_the_spread(monkeypatch):
     V0 = np.random.default_rng(0).normal(size=(50, 3))
     F = np.zeros((1, 3), np.int32)

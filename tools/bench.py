@@ -890,19 +890,49 @@ def bench_speed(args, settings, log=print) -> dict:
     if not (folder / "render.json").exists():
         return {"skipped": f"the scale capture is not rendered ({folder}); render it with "
                            "`.venv/bin/python samples/render_capture.py scale --size full`"}
+    by_size = {int(nv): [] for nv in args.speed_vertices}
+    # the vertex counts take turns, so that a slow spell of the shared machine falls on both
+    for rep in range(max(1, int(args.speed_repeat))):
+        for nv in by_size:
+            log(f"[speed] scale capture at {nv} vertices, run {rep + 1} of {args.speed_repeat} "
+                "(subprocess)")
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--speed-worker", str(folder),
+                   "--speed-vertices", str(nv), "--speed-frames", str(args.speed_frames)]
+            p = subprocess.run(cmd, capture_output=True, text=True)
+            if p.returncode != 0:
+                return {"skipped": f"speed worker ({nv} vertices) failed: {p.stderr[-2000:]}"}
+            by_size[nv].append(json.loads(p.stdout.strip().splitlines()[-1]))
     runs = []
-    for nv in args.speed_vertices:
-        log(f"[speed] scale capture at {nv} vertices (subprocess)")
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--speed-worker", str(folder),
-               "--speed-vertices", str(nv), "--speed-frames", str(args.speed_frames)]
-        p = subprocess.run(cmd, capture_output=True, text=True)
-        if p.returncode != 0:
-            return {"skipped": f"speed worker ({nv} vertices) failed: {p.stderr[-2000:]}"}
-        r = json.loads(p.stdout.strip().splitlines()[-1])
-        r["requested_vertices"] = int(nv)
-        r["target_seconds"] = SPEED_TARGETS.get(int(nv))
+    for nv, reps in by_size.items():
+        r = merge_speed_runs(reps)
+        r["requested_vertices"] = nv
+        r["target_seconds"] = SPEED_TARGETS.get(nv)
         runs.append(r)
     return {"runs": runs}
+
+
+def merge_speed_runs(reps: list) -> dict:
+    """One vertex count's speed record from repeated worker runs (:func:`speed_worker`): the
+    medians over every tracked frame of every run, each run's frame times
+    (``seconds_per_frame_runs``), the median initial mesh and the highest peak memory."""
+    r = dict(reps[0])
+    frames = [d for x in reps for d in x.get("frame_diagnostics", [])]
+    secs = [t for x in reps for t in x["seconds_per_frame"]]
+    r["seconds_per_frame_runs"] = [list(x["seconds_per_frame"]) for x in reps]
+    r["seconds_per_frame"] = secs
+    r["seconds_per_frame_median"] = float(np.median(secs)) if secs else float("nan")
+    r["initial_seconds_runs"] = [x["initial_seconds"] for x in reps]
+    r["initial_seconds"] = float(np.median(r["initial_seconds_runs"]))
+    r["peak_memory_mb"] = max(x["peak_memory_mb"] for x in reps)
+    r["runs"] = len(reps)
+    if frames:
+        r["stage_seconds_median"] = stage_medians(frames)
+        for key, out in (("read_ahead_seconds", "read_ahead_seconds_median"),
+                         ("cpu_seconds", "cpu_seconds_per_frame_median")):
+            vals = [d[key] for d in frames if key in d]
+            r[out] = float(np.median(vals)) if vals else None
+    r.pop("frame_diagnostics", None)
+    return r
 
 
 def speed_worker(folder, vertices: int, frames: int) -> dict:
@@ -915,7 +945,9 @@ def speed_worker(folder, vertices: int, frames: int) -> dict:
     run = run_tracker(data, fr, st, log=lambda *a: print(*a, file=sys.stderr))
     secs = run["seconds"][1:]
     diags = run["diagnostics"][1:]
+    keep = ("stage_seconds", "read_ahead_seconds", "cpu_seconds")
     return {"capture": str(folder), "vertices": int(len(run["V"][0])), "cameras": len(data.rig),
+            "frame_diagnostics": [{k: d[k] for k in keep if k in d} for d in diags],
             "resolution": [data.rig[0].width, data.rig[0].height], "frames": len(run["V"]),
             "initial_seconds": run["seconds"][0],
             "seconds_per_frame_median": float(np.median(secs)) if secs else float("nan"),
@@ -1266,11 +1298,24 @@ def build_report(results: dict, plots: str = "docs/benchmarks") -> str:
             target = r.get("target_seconds")
             verdict = "" if target is None else (
                 f" -> **{'PASS' if r['seconds_per_frame_median'] <= target else 'FAIL'}** (target <= {target:g} s)")
+            if len(r.get("seconds_per_frame_runs") or []) > 1:
+                runs_ = r["seconds_per_frame_runs"]
+                head = (f"{len(runs_)} runs of {r['frames']} frames (a process per run, the vertex "
+                        "counts taking turns; a run's first frame is the initial mesh): initial "
+                        f"mesh {r['initial_seconds']:.1f} s (median; runs "
+                        + ", ".join(f"{x:.1f}" for x in r["initial_seconds_runs"]) + ")")
+                times = (f"median of the {sum(len(x) for x in runs_)} tracked frames; "
+                         + "; ".join(f"run {i + 1}: " + ", ".join(f"{x:.1f}" for x in xs)
+                                     for i, xs in enumerate(runs_)))
+                mem = "peak memory (the highest of the runs)"
+            else:
+                head = (f"{r['frames']} frames in one process (the first is the initial mesh): "
+                        f"initial mesh {r['initial_seconds']:.1f} s")
+                times = "median; frames " + ", ".join(f"{x:.1f}" for x in r["seconds_per_frame"])
+                mem = "peak memory"
             L += [f"{r['vertices']} vertices, {r['cameras']} cameras at {r['resolution'][0]}x"
-                  f"{r['resolution'][1]}, {r['frames']} frames (each tracked frame in one process, the "
-                  f"first is the initial mesh): initial mesh {r['initial_seconds']:.1f} s, "
-                  f"**{r['seconds_per_frame_median']:.1f} s per tracked frame** (median; frames "
-                  f"{', '.join(f'{x:.1f}' for x in r['seconds_per_frame'])}){verdict}; peak memory "
+                  f"{r['resolution'][1]}, {head}, **{r['seconds_per_frame_median']:.1f} s per "
+                  f"tracked frame** ({times}){verdict}; {mem} "
                   f"{r['peak_memory_mb']:.0f} MiB -> **{'PASS' if r['peak_memory_mb'] < 4096 else 'FAIL'}** "
                   "(< 4096 MiB).", "", "| stage | median s / frame |", "|---|---|"]
             L += [f"| {k} | {v:.3f} |" for k, v in sorted(r["stage_seconds_median"].items(), key=lambda kv: -kv[1])]
@@ -1396,6 +1441,9 @@ def main(argv=None) -> int:
     ap.add_argument("--speed-vertices", type=int, nargs="+", default=[15000, 35000],
                     help="vertex counts of the speed benchmark (default 15000 35000)")
     ap.add_argument("--speed-frames", type=int, default=4)
+    ap.add_argument("--speed-repeat", type=int, default=2,
+                    help="runs of the speed benchmark per vertex count, taking turns (default 2; "
+                         "its figures are medians over every frame of every run)")
     ap.add_argument("--skip-nricp", action="store_true")
     ap.add_argument("--skip-ablations", action="store_true")
     ap.add_argument("--skip-variants", action="store_true",
