@@ -1440,7 +1440,11 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat-heavy", type=int, default=2, help="repeats of the hull + initial mesh timing")
     ap.add_argument("--speed-vertices", type=int, nargs="+", default=[15000, 35000],
                     help="vertex counts of the speed benchmark (default 15000 35000)")
-    ap.add_argument("--speed-frames", type=int, default=4)
+    ap.add_argument("--speed-frames", type=int, default=6,
+                    help="frames per speed run, the first built as the initial mesh (default 6). "
+                         "A run's first tracked frames cost more than later ones (the first also "
+                         "counts the run's springs and first-frame textures, and fresh memory "
+                         "pages are faulted in), so a few are tracked and all of them reported")
     ap.add_argument("--speed-repeat", type=int, default=2,
                     help="runs of the speed benchmark per vertex count, taking turns (default 2; "
                          "its figures are medians over every frame of every run)")
