@@ -41,48 +41,36 @@ def row_norms(x, keepdims: bool = False) -> np.ndarray:
     return n[:, None] if keepdims else n
 
 
-def row_max(x) -> np.ndarray:
-    """``x.max(axis=1)`` of a 2-D array with at least one column."""
+def _row_fold(x, op, reduce, dtype=None) -> np.ndarray:
+    """``reduce(x, axis=1)`` of a 2-D array as ``op`` folded over its columns, left to right
+    (numpy's own reduction for anything else, and for rows without columns)."""
     x = np.asarray(x)
     if x.ndim != 2 or x.shape[1] == 0:
-        return x.max(axis=1)
-    out = x[:, 0].copy()
+        return reduce(x, axis=1)
+    out = x[:, 0].astype(x.dtype if dtype is None else dtype)      # a copy
     for j in range(1, x.shape[1]):
-        np.maximum(out, x[:, j], out=out)
+        op(out, x[:, j], out=out)
     return out
+
+
+def row_max(x) -> np.ndarray:
+    """``x.max(axis=1)`` of a 2-D array."""
+    return _row_fold(x, np.maximum, np.max)
 
 
 def row_min(x) -> np.ndarray:
-    """``x.min(axis=1)`` of a 2-D array with at least one column."""
-    x = np.asarray(x)
-    if x.ndim != 2 or x.shape[1] == 0:
-        return x.min(axis=1)
-    out = x[:, 0].copy()
-    for j in range(1, x.shape[1]):
-        np.minimum(out, x[:, j], out=out)
-    return out
+    """``x.min(axis=1)`` of a 2-D array."""
+    return _row_fold(x, np.minimum, np.min)
 
 
 def row_all(b) -> np.ndarray:
     """``b.all(axis=1)`` of a 2-D array."""
-    b = np.asarray(b)
-    if b.ndim != 2 or b.shape[1] == 0:
-        return b.all(axis=1)
-    out = b[:, 0].astype(bool)
-    for j in range(1, b.shape[1]):
-        out &= b[:, j].astype(bool, copy=False)
-    return out
+    return _row_fold(b, np.logical_and, np.all, bool)
 
 
 def row_any(b) -> np.ndarray:
     """``b.any(axis=1)`` of a 2-D array."""
-    b = np.asarray(b)
-    if b.ndim != 2 or b.shape[1] == 0:
-        return b.any(axis=1)
-    out = b[:, 0].astype(bool)
-    for j in range(1, b.shape[1]):
-        out |= b[:, j].astype(bool, copy=False)
-    return out
+    return _row_fold(b, np.logical_or, np.any, bool)
 
 
 def column_min(x) -> np.ndarray:
