@@ -155,7 +155,7 @@ from .forces.silhouette import silhouette_force
 from .forces.smoothness import Springs, scale_free_rest, smoothness_force, springs_for_mesh
 from .mesh import MeshTopology
 from .mesh import face_cross, face_normals, vertex_normals
-from .rowops import row_any, row_norms, row_sq
+from .rowops import row_any, row_norms, row_sq, zero_rows
 from .threads import blas_threads, map_threads
 
 __all__ = ["DivergenceError", "IntegratorSettings", "MeshState", "ForceModel", "DeformResult",
@@ -762,7 +762,7 @@ def _deform(V, model, settings, force_hook, callback, start_pairs) -> DeformResu
         if release and released.any():
             for name in release:
                 if name in raw:
-                    raw[name] = np.where(released[:, None], 0.0, raw[name])
+                    raw[name] = zero_rows(raw[name], released)
         bad = [k for k, f in raw.items() if not np.all(np.isfinite(f))]
         if bad:
             raise DivergenceError(it, "non-finite values in the raw force(s) " + ", ".join(bad), V)

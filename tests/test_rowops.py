@@ -70,3 +70,22 @@ def test_cross_matches_numpy_bit_for_bit():
     assert np.array_equal(R.cross3(i, j), np.cross(i, j))
     # two-component vectors are numpy's business
     assert np.array_equal(R.cross3(a[:, :2], b[:, :2]), np.cross(a[:, :2], b[:, :2]))
+
+
+def test_row_scaling_division_and_zeroing_match_the_broadcasts():
+    x = _wide_range((8_000, 3), np.float64, 8)
+    c = _wide_range((8_000,), np.float64, 9)
+    c[:3] = [0.0, -0.0, np.nan]
+    f = x.astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for a in (x, f, x[:, :2]):
+            assert np.array_equal(R.scale_rows(a, c), a * c[:, None], equal_nan=True)
+            assert np.array_equal(R.divide_rows(a, c), a / c[:, None], equal_nan=True)
+            assert R.divide_rows(a, c).dtype == (a / c[:, None]).dtype
+    rows = c > 0
+    z = R.zero_rows(x, rows)
+    assert np.array_equal(z, np.where(rows[:, None], 0.0, x)) and z is not x
+    assert np.signbit(R.zero_rows(-x, rows)[rows]).sum() == 0          # +0.0 as np.where gives
+    i = np.arange(12).reshape(4, 3)
+    assert np.array_equal(R.zero_rows(i, [True, False, True, False]),
+                          np.where(np.array([True, False, True, False])[:, None], 0.0, i))

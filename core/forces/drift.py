@@ -45,7 +45,7 @@ from scipy.spatial import cKDTree
 
 from ..threads import map_threads, worker_count
 from . import ForceInputError
-from ..rowops import row_min, row_norms, row_sq
+from ..rowops import row_min, row_norms, row_sq, scale_rows
 
 __all__ = ["FlowLines", "nearest_points_on_segments", "line_potential", "nearest_lines", "drift_force",
            "drift_energy", "NEAREST_SAMPLES"]
@@ -89,10 +89,11 @@ def line_potential(q, s, e, form: str = "end"):
     if form == "paper":
         E = row_sq(s - p) - row_sq(qp)
         inside = (t < 1) & ~before & (uu > 0)
-        grad = -2.0 * qp + 2.0 * (p - s) * inside[:, None]
+        grad = -2.0 * qp + scale_rows(2.0 * (p - s), inside)
     else:
         E = -row_sq(e - p) - row_sq(qp)
-        grad = np.where(before[:, None], 2.0 * (s - q), 2.0 * (e - q))
+        grad = 2.0 * (e - q)
+        grad[before] = 2.0 * (s[before] - q[before])     # np.where's values, row by row
         # a degenerate line (s == e) is a point attractor either way
     return E, grad
 
@@ -272,12 +273,12 @@ def drift_force(V, starts, ends, form: str = "end", spacing: float | None = None
         gn = None
         if normals is not None:
             nrm = np.asarray(normals, np.float64)
-            gn = np.einsum("ij,ij->i", g, nrm)[:, None] * nrm
+            gn = scale_rows(nrm, np.einsum("ij,ij->i", g, nrm))
             g = g - gn
         d = 0.5 * row_norms(g)
         with np.errstate(divide="ignore", invalid="ignore"):
             f = np.where(d > dead_zone, 1.0 - dead_zone / d, 0.0)
-        g = g * f[:, None]
+        g = scale_rows(g, f)
         if gn is not None:
             g = g + gn
     return g, lines

@@ -95,7 +95,7 @@ import numpy as np
 
 from ..threads import map_threads, worker_count
 from . import ForceInputError, View
-from ..rowops import cross3, row_all, row_any, row_norms
+from ..rowops import cross3, row_all, row_any, row_norms, scale_rows
 
 __all__ = ["TextureStats", "tangent_frames", "patch_offsets", "sample_patches",
            "reference_textures", "photometric_energy", "photometric_force", "prepare_view"]
@@ -500,15 +500,23 @@ def _patch_values_and_jacobian(V, frames, view: View, idx, spacing, size, normal
     ok = row_all(inside)
     val = _remap(img, u.ravel(), v.ravel()).reshape(k, s, 9)
     if normalize == "zncc":
-        # centre values and derivatives over the patch (the mean as one BLAS product)
-        val -= (val.reshape(k, s * 9) @ _patch_mean_matrix(s))[:, None, :]
+        # centre values and derivatives over the patch (the mean as one BLAS product), the
+        # mean repeated per sample so that the subtraction runs over whole rows (a broadcast
+        # over the samples has an inner loop 9 long: 2.5 against 1.8 ms at 12k vertices)
+        flat = val.reshape(k, s * 9)
+        flat -= np.tile(flat @ _patch_mean_matrix(s), (1, s))
+        val = flat.reshape(k, s, 9)
     c = val[..., :3]                                                  # (k, s, 3)
     contrast = np.sqrt(np.einsum("ksc,ksc->k", c, c) / np.float32(3 * s))   # (k,)
     ok &= contrast >= np.float32(MIN_CONTRAST)
     dc = val[..., 3:]                                                 # (k, s, 6)
     if normalize == "zncc":
         r = np.sqrt(contrast ** 2 + np.float32(_EPS ** 2))           # (k,)
-        p = c / r[:, None, None]
+        # c / r a channel at a time (c is a strided view: the broadcast's inner loop would be
+        # 3 long; 0.74 against 1.42 ms at 12k vertices)
+        p = np.empty((k, s, 3), np.float32)
+        for ch in range(3):
+            np.divide(c[:, :, ch], r[:, None], out=p[:, :, ch])
         # d r / d uv = mean(p . dc)
         dr = np.stack([np.einsum("ksc,ksc->k", p, dc[..., 0:3]),
                        np.einsum("ksc,ksc->k", p, dc[..., 3:6])], axis=1) / np.float32(3 * s)
@@ -580,7 +588,12 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     def one_gradient(kept_view):
         idx, p, dc, dr, r, J = kept_view[:6]
         gu = _contract(p - pbar[idx], p, dc, dr, r).astype(np.float64)   # (k, 2)
-        return idx, gu[:, 0, None] * J[:, 0] + gu[:, 1, None] * J[:, 1]
+        # gu_x J_x + gu_y J_y, one coordinate at a time (the same products as broadcasting
+        # over (k, 3), without its inner loop 3 long)
+        g = np.empty((len(idx), 3))
+        for a in range(3):
+            np.add(gu[:, 0] * J[:, 0, a], gu[:, 1] * J[:, 1, a], out=g[:, a])
+        return idx, g
 
     # cameras in parallel (sampling, then each camera's gradient terms), summed in camera
     # order: the result does not depend on the threads
@@ -595,7 +608,7 @@ def _analytic_gradient(V, normals, views, visible, spacing, size, normalize, min
     grad = np.zeros((n, 3))
     _add_rows([grad], [(idx, (g,)) for idx, g in map_threads(one_gradient, kept)])
     with np.errstate(invalid="ignore", divide="ignore"):
-        grad *= (2.0 / N)[:, None]
+        grad = scale_rows(grad, 2.0 / N)
     grad[~(N >= 2)] = 0.0
     return E, grad
 

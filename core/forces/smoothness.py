@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import ForceInputError
-from ..rowops import row_norms
+from ..rowops import row_norms, scale_rows
 
 __all__ = ["Springs", "springs_for_mesh", "smoothness_force", "spring_energy", "scale_free_rest"]
 
@@ -158,10 +158,11 @@ def smoothness_force(V, springs: Springs, velocity=None, damping=0.0,
         c = np.where(L > 0, springs.k * (L - float(rest_scale) * springs.rest) / L, 0.0)
     # force c d on pairs[:, 0], its opposite on pairs[:, 1], summed per vertex by one sparse
     # product (at 34,123 vertices 12 ms against 32 ms for six bincounts)
-    out = springs.incidence(len(V)) @ (d * c[:, None])
+    out = springs.incidence(len(V)) @ scale_rows(d, c)
     if velocity is not None:
         dv = np.asarray(damping, np.float64)
-        out -= (dv[:, None] if dv.ndim == 1 else dv) * np.asarray(velocity, np.float64)
+        vel = np.asarray(velocity, np.float64)
+        out -= scale_rows(vel, dv) if dv.ndim == 1 else dv * vel
     return out
 
 
