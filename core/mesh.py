@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from .rowops import column_max, column_min, cross3, divide_rows, row_any, row_max, row_norms
+from .rowops import column_max, column_min, cross3, row_any, row_max, row_norms, unit_rows
 from .threads import map_threads, worker_count
 
 __all__ = [
@@ -356,17 +356,7 @@ def face_normals(V, F, cross=None) -> np.ndarray:
     V = _as_V(V)
     F = _as_F(F, len(V))
     c = _face_cross(V, F) if cross is None else cross
-    return _unit_rows(c)
-
-
-def _unit_rows(x):
-    """Rows of ``x`` (k, 3) divided by their lengths, zero where the length is not positive
-    (``np.where(norm > 0, x / norm, 0.0)``, bit for bit, a column at a time)."""
-    norm = row_norms(x)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = divide_rows(x, norm)
-    out[~(norm > 0)] = 0.0
-    return out
+    return unit_rows(c)
 
 
 def face_areas(V, F) -> np.ndarray:
@@ -389,7 +379,7 @@ def vertex_normals(V, F, cross=None) -> np.ndarray:
     n = len(V)
     idx = F.ravel()
     N = np.stack([np.bincount(idx, weights=np.repeat(c[:, k], 3), minlength=n) for k in range(3)], 1)
-    return _unit_rows(N)
+    return unit_rows(N)
 
 
 def mesh_volume(V, F) -> float:

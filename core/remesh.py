@@ -45,8 +45,8 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from .mesh import untangle
+from .rowops import cross3, row_norms, unit_rows
 from .threads import worker_count
-from .rowops import cross3, row_norms
 
 __all__ = ["target_edge_length", "edge_length_cv", "isotropic_remesh", "closest_points_on_mesh"]
 
@@ -56,17 +56,12 @@ def _face_normals(V, F):
     return cross3(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
 
 
-def _unit(x):
-    n = np.linalg.norm(x, axis=-1, keepdims=True)
-    return np.divide(x, n, out=np.zeros_like(x), where=n > 0)
-
-
 def _vertex_normals(V, F):
     fn = _face_normals(V, F)
     idx = F.ravel()
     vn = np.stack([np.bincount(idx, weights=np.repeat(fn[:, j], 3), minlength=len(V))
                    for j in range(3)], axis=1)
-    return _unit(vn)
+    return unit_rows(vn)
 
 
 def _edges(F, n: int | None = None):
@@ -321,14 +316,14 @@ def _collapse_checks(V, F, A, VF, a, b, c, d, val, lo, hi, cos_fold):
     a0 = row_norms(n0)
     a1 = row_norms(n1)
     # a degenerate old face has no normal: compare with the edge's (area-weighted) normal
-    ref = _unit(n0)
+    ref = unit_rows(n0)
     degenerate = a0 <= tiny
     if degenerate.any():
         fan = np.zeros((len(a), 3))
         for j in range(3):
             fan[:, j] = np.bincount(r, weights=n0[:, j], minlength=len(a))
-        ref[degenerate] = _unit(fan)[r[degenerate]]
-    bad = (np.einsum("ij,ij->i", _unit(n1), ref) < cos_fold) | (a1 <= tiny)
+        ref[degenerate] = unit_rows(fan)[r[degenerate]]
+    bad = (np.einsum("ij,ij->i", unit_rows(n1), ref) < cos_fold) | (a1 <= tiny)
     badc = np.zeros(len(a), dtype=bool)
     np.logical_or.at(badc, r, bad)
     return ok & ~badc, p
@@ -400,12 +395,12 @@ def _flip_valence(V, F, max_rounds: int = 10, target: int = 6, min_gain: float =
         if len(idx) == 0:
             break
         a, b, c, d = a[idx], b[idx], c[idx], d[idx]
-        n_old1 = _unit(cross3(V[b] - V[a], V[c] - V[a]))
-        n_old2 = _unit(cross3(V[a] - V[b], V[d] - V[b]))
+        n_old1 = unit_rows(cross3(V[b] - V[a], V[c] - V[a]))
+        n_old2 = unit_rows(cross3(V[a] - V[b], V[d] - V[b]))
         g1 = cross3(V[d] - V[a], V[c] - V[a])
         g2 = cross3(V[b] - V[d], V[c] - V[d])
-        n1, n2 = _unit(g1), _unit(g2)
-        s = _unit(n_old1 + n_old2)
+        n1, n2 = unit_rows(g1), unit_rows(g2)
+        s = unit_rows(n_old1 + n_old2)
         geo = (np.einsum("ij,ij->i", n1, n2) > 0.5) & (np.einsum("ij,ij->i", n1, s) > 0.5) \
             & (np.einsum("ij,ij->i", n2, s) > 0.5)
         geo &= np.einsum("ij,ij->i", n1, n2) >= np.einsum("ij,ij->i", n_old1, n_old2) - 0.2

@@ -143,3 +143,13 @@ def zero_rows(x, rows) -> np.ndarray:
     out = np.array(x, dtype=np.result_type(np.asarray(x), 0.0))
     out[np.asarray(rows, bool)] = 0.0
     return out
+
+
+def unit_rows(x) -> np.ndarray:
+    """The rows of a 2-D ``x`` divided by their lengths, zero where the length is not positive
+    (``np.where(norm > 0, x / norm, 0.0)`` bit for bit, a column at a time)."""
+    norm = row_norms(x)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = divide_rows(x, norm)
+    out[~(norm > 0)] = 0.0
+    return out

@@ -89,3 +89,14 @@ def test_row_scaling_division_and_zeroing_match_the_broadcasts():
     i = np.arange(12).reshape(4, 3)
     assert np.array_equal(R.zero_rows(i, [True, False, True, False]),
                           np.where(np.array([True, False, True, False])[:, None], 0.0, i))
+
+
+def test_unit_rows_match_the_where_form_and_zero_the_rows_without_length():
+    x = _wide_range((6_000, 3), np.float64, 10)
+    x[:3] = [[0.0, 0.0, 0.0], [np.nan, 1.0, 0.0], [-0.0, 0.0, 0.0]]
+    norm = np.linalg.norm(x, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ref = np.where(norm > 0, x / norm, 0.0)
+    u = R.unit_rows(x)
+    assert np.array_equal(u, ref) and not np.signbit(u[:3]).any()
+    assert np.allclose(np.linalg.norm(u[3:], axis=1), 1.0)

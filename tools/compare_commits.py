@@ -70,6 +70,16 @@ def scale_frames(tool: str, n_frames: int):
     return data, data.frames[:n_frames + 1], m
 
 
+def frame0_mesh(tracker, data, frames, vertices):
+    """``(V0, F)``: frame ``frames[0]``'s mesh at ``vertices``, built by ``tracker`` (the
+    module) once and then tracked from by every variant."""
+    import bench
+
+    first = bench.run_tracker(data, frames[:1], tracker.TrackerSettings(vertices=vertices),
+                              log=lambda *a: None)
+    return first["V"][0], first["F"]
+
+
 def _track(tracker, data, frames, vertices, V0, F):
     """Seconds of each tracked frame (frames[1:]) from the frame-0 mesh ``V0``, each frame's
     diagnostics (stage seconds, process CPU seconds) and the last frame's vertices."""
@@ -122,9 +132,7 @@ def main(argv=None) -> int:
         try:
             old = _load_other(tree)
             for nv in args.vertices:
-                first = bench.run_tracker(data, frames[:1], new.TrackerSettings(vertices=nv),
-                                          log=lambda *a: None)
-                V0, F = first["V"][0], first["F"]
+                V0, F = frame0_mesh(new, data, frames, nv)
                 secs = {"other": [], "this": []}
                 diags = {"other": [], "this": []}
                 last = {}

@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     import bench
-    from compare_commits import _track, scale_frames
+    from compare_commits import _track, frame0_mesh, scale_frames
     from elastic_mesh_capture.core import tracker
 
     found = scale_frames("compare_threads", args.frames)
@@ -51,9 +51,7 @@ def main(argv=None) -> int:
     try:
         for nv in args.vertices:
             os.environ.pop("EMC_THREADS", None)
-            first = bench.run_tracker(data, frames[:1], tracker.TrackerSettings(vertices=nv),
-                                      log=lambda *a: None)
-            V0, F = first["V"][0], first["F"]
+            V0, F = frame0_mesh(tracker, data, frames, nv)
             secs = {"default": [], "one": []}
             cpu = {"default": [], "one": []}
             last = {}

@@ -43,9 +43,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..rowops import row_min, row_norms, row_sq, scale_rows
 from ..threads import map_threads, worker_count
 from . import ForceInputError
-from ..rowops import row_min, row_norms, row_sq, scale_rows
 
 __all__ = ["FlowLines", "nearest_points_on_segments", "line_potential", "nearest_lines", "drift_force",
            "drift_energy", "NEAREST_SAMPLES"]

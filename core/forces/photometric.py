@@ -93,9 +93,9 @@ from typing import Sequence
 
 import numpy as np
 
+from ..rowops import cross3, divide_rows, row_all, row_any, row_norms, scale_rows
 from ..threads import map_threads, worker_count
 from . import ForceInputError, View
-from ..rowops import cross3, row_all, row_any, row_norms, scale_rows
 
 __all__ = ["TextureStats", "tangent_frames", "patch_offsets", "sample_patches",
            "reference_textures", "photometric_energy", "photometric_force", "prepare_view"]
@@ -162,7 +162,7 @@ def tangent_frames(normals):
     a[~use_y, 0] = 1.0
     a[use_y, 1] = 1.0
     t1 = cross3(N, a)
-    t1 /= np.maximum(row_norms(t1, keepdims=True), 1e-300)
+    t1 = divide_rows(t1, np.maximum(row_norms(t1), 1e-300))
     t2 = cross3(N, t1)
     return t1, t2
 

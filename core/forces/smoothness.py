@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import ForceInputError
 from ..rowops import row_norms, scale_rows
+from . import ForceInputError
 
 __all__ = ["Springs", "springs_for_mesh", "smoothness_force", "spring_energy", "scale_free_rest"]
 
