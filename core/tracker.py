@@ -973,6 +973,13 @@ def track(get_frame: Callable[[int], Frame], frames, settings: TrackerSettings |
     todo = frames[1:] if resume is None else [f for f in frames if f > int(resume["frame"])]
     # Each frame to track is read, and its flow hull carved, on a background thread while the
     # frame before it deforms (core.threads.Prefetch; nothing runs ahead with EMC_THREADS=1).
+    # The read starts with the frame, so it runs beside the motion flow and the textures of t
+    # (on the scale capture at 34,123 vertices it was done before the deformation began, and
+    # about 5 of the deformation's core-seconds per frame were idle). Starting it when the
+    # deformation starts instead, to fill those, was slower: same-process ratio 1.137 over
+    # 12 frames, process CPU per frame 13.0 against 12.1 s (ad hoc at cf4553e,
+    # docs/benchmarks/experiments/compare_cf4553e_late_read.json): the deformation's short
+    # numpy operations then share the GIL with the read.
     # The BLAS limit is set for the whole run, before that thread starts: threadpoolctl's scan
     # of the loaded libraries (once per process, core.threads.prepare_blas_control) must not
     # meet an extension module imported on another thread, or both wait for ever (it hung
