@@ -520,11 +520,12 @@ class _ContactGuard:
 
     def __init__(self, V, F, settings: IntegratorSettings, start_pairs=None,
                  topology: MeshTopology | None = None):
-        from .mesh import intersecting_pairs
+        from .mesh import FaceBoxes, intersecting_pairs
 
         self.F = F
         self.s = settings
         self._pairs = intersecting_pairs
+        self._boxes = FaceBoxes
         self.stats = {"checks": 0, "intersecting_pairs_found": 0, "vertices_held": 0,
                       "vertices_slid": 0, "full_reverts": 0, "seconds": 0.0,
                       "final_intersecting_pairs": None}
@@ -562,8 +563,10 @@ class _ContactGuard:
         back = float(self.s.collision_backoff)
         moved = None             # faces moved by the last round: only their pairs can change
         slide = int(self.s.collision_slide)
+        boxes = None             # the faces' boxes at V, updated for the faces each round moves
         for k in range(max(1, int(self.s.collision_passes)) + slide + 1):
-            P = self._pairs(V, self.F, active=moved)
+            boxes = self._boxes(V, self.F) if boxes is None else boxes.update(V, moved)
+            P = self._pairs(V, self.F, active=moved, boxes=boxes)
             if len(self.tolerated) and len(P):
                 P = P[~np.isin(_pair_keys(P, len(self.F)), self.tolerated)]
             if len(P) == 0:

@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from .rowops import column_max, column_min, cross3, row_any, row_max, row_norms, unit_rows
+from .rowops import column_max, column_min, cross3, row_any, row_norms, unit_rows
 from .threads import map_threads, worker_count
 
 __all__ = [
@@ -23,7 +23,7 @@ __all__ = [
     "ring_neighbourhood",
     "face_cross", "row_norms", "face_normals", "face_areas", "vertex_normals", "edge_lengths", "is_watertight",
     "is_manifold", "euler_characteristic", "structural_springs", "flex_springs", "spring_lengths",
-    "geodesic_distances", "self_intersections", "intersecting_pairs", "untangle",
+    "geodesic_distances", "self_intersections", "intersecting_pairs", "FaceBoxes", "untangle",
     "remove_unreferenced",
     "mesh_volume", "bounding_box",
 ]
@@ -742,8 +742,51 @@ def _faces_sharing_cells(act, ilo, ihi, dims):
     return np.flatnonzero(mark[first] | big)
 
 
+class FaceBoxes:
+    """The faces' axis-aligned bounding boxes, one contiguous array per axis, kept up to date
+    as some vertices move (the broad phase of :func:`intersecting_pairs`).
+
+    A contact guard tests the same mesh again and again with only a few faces moved between
+    tests: :meth:`update` recomputes the boxes of those faces only, and passed as ``boxes``
+    the test skips the whole mesh's gather. The values are those a fresh computation gives
+    (minima and maxima are exact), so the test's pairs, and their order, are the same.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int32
+    """
+
+    def __init__(self, V, F):
+        V = _as_V(V)
+        self.F = _as_F(F, len(V))
+        self._corners = [np.ascontiguousarray(self.F[:, k]) for k in range(3)]
+        self.lo, self.hi = [], []
+        for a in range(3):
+            lo, hi = self._axis(V, a, None)
+            self.lo.append(lo)
+            self.hi.append(hi)
+
+    def _axis(self, V, a, faces):
+        va = np.ascontiguousarray(V[:, a])
+        c = self._corners if faces is None else [f[faces] for f in self._corners]
+        x0, x1, x2 = va[c[0]], va[c[1]], va[c[2]]
+        return np.minimum(np.minimum(x0, x1), x2), np.maximum(np.maximum(x0, x1), x2)
+
+    def update(self, V, faces) -> "FaceBoxes":
+        """Recompute the boxes of ``faces`` (indices, or an (m,) bool mask) at positions ``V``."""
+        faces = np.asarray(faces)
+        if faces.dtype == bool:
+            faces = np.flatnonzero(faces)
+        if len(faces):
+            V = _as_V(V)
+            for a in range(3):
+                self.lo[a][faces], self.hi[a][faces] = self._axis(V, a, faces)
+        return self
+
+
 def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_000,
-                       active=None) -> np.ndarray:
+                       active=None, boxes: FaceBoxes | None = None) -> np.ndarray:
     """Pairs of faces that intersect, excluding pairs that share a vertex.
 
     Broad phase: a uniform grid whose cell is the median face bounding-box extent; each face
@@ -763,6 +806,9 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
     active : (m,) bool, optional
         Test only the pairs with at least one active face (e.g. the faces that moved since a
         full test: the other pairs cannot have changed).
+    boxes : FaceBoxes, optional
+        The faces' boxes at ``V`` when the caller keeps them (:meth:`FaceBoxes.update` after
+        each move); else computed here.
 
     Returns
     -------
@@ -773,18 +819,23 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
     F = _as_F(F, len(V))
     if len(F) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    T = V[F]                                        # (m, 3, 3)
-    # (element-wise over the three corners: numpy's reduction over a middle axis of length 3
-    # is several times slower)
-    lo = np.minimum(np.minimum(T[:, 0], T[:, 1]), T[:, 2])
-    hi = np.maximum(np.maximum(T[:, 0], T[:, 1]), T[:, 2])
+    if boxes is None:
+        boxes = FaceBoxes(V, F)
+    elif len(boxes.lo[0]) != len(F):
+        raise MeshError(f"boxes are of {len(boxes.lo[0])} faces, F has {len(F)}")
+    # one axis at a time (numpy's element-wise work on (m, 3) rows has an inner loop three
+    # elements long, several times slower): 68k faces 9.6 ms instead of 13.8 ms, same values
+    lo_c, hi_c = boxes.lo, boxes.hi
     if cell_size is None:
-        ext = row_max(hi - lo)
+        ext = np.maximum(np.maximum(hi_c[0] - lo_c[0], hi_c[1] - lo_c[1]), hi_c[2] - lo_c[2])
         med = float(np.median(ext))
         cell_size = med if med > 0 else float(ext.max() or 1.0)
-    origin = column_min(lo)
-    ilo = np.floor((lo - origin) / cell_size).astype(np.int64)
-    ihi = np.floor((hi - origin) / cell_size).astype(np.int64)
+    ilo = np.empty((len(F), 3), np.int64)
+    ihi = np.empty((len(F), 3), np.int64)
+    for a in range(3):
+        origin = lo_c[a].min()
+        ilo[:, a] = np.floor((lo_c[a] - origin) / cell_size)
+        ihi[:, a] = np.floor((hi_c[a] - origin) / cell_size)
     dims = column_max(ihi) + 1
     act = None
     faces = None                                    # the faces listed in the grid (None: all)
@@ -808,8 +859,6 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
         cell, tri, start = cell[keep], tri[keep], start[keep]
     order = _stable_order(cell, int(np.prod(dims)))
     cell, tri, start = cell[order], tri[order], start[order]
-    lo_c = [np.ascontiguousarray(lo[:, a]) for a in range(3)]      # the boxes by axis
-    hi_c = [np.ascontiguousarray(hi[:, a]) for a in range(3)]
 
     def one_block(b):
         """The intersecting pairs homed in the cells of entries ``b[0]:b[1]``."""
@@ -835,7 +884,7 @@ def intersecting_pairs(V, F, cell_size: float | None = None, chunk: int = 2_000_
         out = [np.zeros((0, 2), dtype=np.int64)]
         for s in range(0, len(i), chunk):
             ii, jj = i[s:s + chunk], j[s:s + chunk]
-            h = _tri_tri_intersect(T[ii], T[jj])
+            h = _tri_tri_intersect(V[F[ii]], V[F[jj]])
             out.append(np.stack([ii[h], jj[h]], axis=1))
         return np.concatenate(out)
 

@@ -175,6 +175,34 @@ def test_intersecting_pairs_with_active_faces_is_the_full_test_restricted_to_the
         M.intersecting_pairs(V2, F2, active=np.ones(3, bool))
 
 
+
+def test_face_boxes_updated_for_moved_faces_give_the_fresh_test():
+    V, F = M.icosphere(3)
+    rng = np.random.default_rng(5)
+    V2 = np.vstack([V, V * 0.9 + [1.2, 0.1, 0.0]])
+    F2 = np.vstack([F, F + len(V)]).astype(np.int32)
+    boxes = M.FaceBoxes(V2, F2)
+    # move a few vertices: only the faces that use them are recomputed
+    W = V2.copy()
+    moved_v = rng.choice(len(W), 30, replace=False)
+    W[moved_v] += rng.normal(0, 0.2, (30, 3))
+    moved_f = np.isin(F2, moved_v).any(axis=1)
+    boxes.update(W, moved_f)
+    fresh = M.FaceBoxes(W, F2)
+    for a in range(3):
+        assert np.array_equal(boxes.lo[a], fresh.lo[a]) and np.array_equal(boxes.hi[a], fresh.hi[a])
+        assert np.array_equal(boxes.lo[a], W[F2][:, :, a].min(axis=1))
+    # the stale boxes differ, so the update did something
+    assert not np.array_equal(M.FaceBoxes(V2, F2).lo[0], boxes.lo[0])
+    want = M.intersecting_pairs(W, F2)
+    assert len(want) > 0
+    assert np.array_equal(M.intersecting_pairs(W, F2, boxes=boxes), want)
+    act = moved_f
+    assert np.array_equal(M.intersecting_pairs(W, F2, active=act, boxes=boxes),
+                          M.intersecting_pairs(W, F2, active=act))
+    with pytest.raises(M.MeshError, match="boxes are of"):
+        M.intersecting_pairs(V, F, boxes=boxes)
+
 def test_self_intersections_hand_made():
     # two triangles crossing like links of a chain -> exactly one pair
     V = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0],
