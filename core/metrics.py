@@ -704,8 +704,37 @@ def silhouette_iou(V, F, camera: Camera, mask, supersample: int = 4,
     float
         IoU in [0, 1]; NaN when both the silhouette and the mask are empty.
     """
+    if supersample == 1:
+        binary = _binary_mask(mask, camera)
+        if binary is not None:
+            # pixel-centre coverage against a 0/1 mask: the sums of the general formula are
+            # pixel counts, so counting the two sets gives the same float (at 1024x768 about
+            # 12 ms less per camera than the float images of the general path)
+            V, F = _check_mesh(V, F)
+            cov = np.isfinite(render(V, F, camera, scale=1.0, cull_backfaces=cull_backfaces,
+                                     face_ids=False)[0])
+            union = np.count_nonzero(cov | binary)
+            if union == 0:
+                return float("nan")
+            return float(np.float64(np.count_nonzero(cov & binary)) / np.float64(union))
     m = _mask_to_float(mask, camera)
     return _soft_iou(silhouette_coverage(V, F, camera, supersample, cull_backfaces), m)
+
+
+def _binary_mask(mask, camera: Camera):
+    """The mask as (H, W) bool when it holds only 0 and 1 (bool, or integers whose maximum
+    is <= 1, as :func:`_mask_to_float` reads them), else None."""
+    m = np.asarray(mask)
+    if m.ndim == 3 and m.shape[2] in (1, 3, 4):
+        m = m[..., 0]
+    if m.shape != (camera.height, camera.width):
+        return None              # _mask_to_float raises the error
+    if m.dtype == bool:
+        return m
+    if np.issubdtype(m.dtype, np.integer) and (not m.size or (int(m.min()) >= 0
+                                                               and int(m.max()) <= 1)):
+        return m != 0
+    return None
 
 
 def silhouette_ious(V, F, rig: Sequence[Camera], masks, supersample: int = 4,

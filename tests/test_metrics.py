@@ -231,6 +231,27 @@ def test_mesh_exactly_inside_its_own_mask_gives_iou_one():
     assert list(ious) == rig.names and all(0.95 < v < 1.0 for v in ious.values())
 
 
+def test_pixel_centre_iou_against_a_binary_mask_is_the_general_formula():
+    """silhouette_iou with supersample=1 and a 0/1 mask counts pixels instead of building
+    float images (the tracker's per-frame diagnostics): the same float as the general path."""
+    V, F = M.icosphere(3)
+    V = V * [1.0, 0.6, 1.3]
+    rng = np.random.default_rng(2)
+    for cam in ring(4):
+        cov = MT.silhouette_coverage(V, F, cam, supersample=1)
+        noisy = (cov > 0) ^ (rng.random(cov.shape) < 0.02)
+        for mask in (noisy, noisy.astype(np.uint8), np.dstack([noisy.astype(np.uint8)] * 3)):
+            want = MT._soft_iou(cov, MT._mask_to_float(mask, cam))
+            got = MT.silhouette_iou(V, F, cam, mask, supersample=1)
+            assert 0.5 < got < 0.99 and got == want
+        # 0/255 and fractional masks take the general path
+        assert MT._binary_mask(noisy.astype(np.uint8) * 255, cam) is None
+        assert MT._binary_mask(noisy * 0.5, cam) is None
+        assert MT._binary_mask(noisy.astype(np.int8) - 1, cam) is None    # -1 is not 0 or 1
+    empty = np.zeros((cam.height, cam.width), bool)
+    assert np.isnan(MT.silhouette_iou(V + 100.0, F, cam, empty, supersample=1))
+
+
 def test_closed_mesh_coverage_is_the_same_from_its_front_faces_alone():
     """What the tracker's IoU diagnostics rely on: a closed, consistently oriented mesh covers
     the same pixels with its back faces culled, folded and in either orientation (a ray that
