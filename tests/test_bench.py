@@ -122,7 +122,16 @@ def test_each_section_names_the_machine_it_ran_on():
     run = bench._run_info(12.0)
     assert run["host"] and run["cpu"] and run["cores"] >= 1
     line = bench._section_run({"run": run, "command": "./emc bench"})
-    assert f"on `{run['host']}` ({run['cpu']}, {run['cores']} logical cores)" in line
+    assert f"on `{run['host']}` ({run['cpu']}" in line and f"{run['cores']} logical cores)" in line
+    # the CPU's family and model and numpy's SIMD target tell apart hosts of one name
+    run.update(cpu="AMD EPYC", cpu_id="family 26 model 2", simd="AVX512_SKX")
+    line = bench._section_run({"run": run, "command": "./emc bench"})
+    assert ("(AMD EPYC, family 26 model 2, numpy SIMD AVX512_SKX, "
+            f"{run['cores']} logical cores)") in line
+    # sections stored before those were recorded name what they have
+    older = {k: v for k, v in run.items() if k not in ("cpu_id", "simd")}
+    assert f"(AMD EPYC, {run['cores']} logical cores)" in bench._section_run(
+        {"run": older, "command": "./emc bench"})
     # a section stored before the machine was recorded says nothing about it
     old = {k: v for k, v in run.items() if k not in ("host", "cpu", "cores")}
     assert " on `" not in bench._section_run({"run": old, "command": "./emc bench"})

@@ -75,22 +75,43 @@ PAPER = {"texture_error_off": 10.20, "texture_error_on": 9.82}
 # ============================================================================================
 # machine
 # ============================================================================================
+#: numpy's SIMD targets, best first: the first one this CPU has is the one its kernels run
+_SIMD = ("AVX512_SPR", "AVX512_ICL", "AVX512_SKX", "AVX512F", "AVX2", "SSE42", "ASIMD", "VSX")
+
+
 def machine_info() -> dict:
-    """Host name, CPU model (/proc/cpuinfo), logical cores, load average, library versions."""
+    """Host name, CPU model (/proc/cpuinfo: its name, family and model), logical cores, load
+    average, library versions, and numpy's best SIMD target on this CPU.
+
+    The family and model and the SIMD target tell apart hosts that share a name ("AMD
+    EPYC"): numpy's kernels differ by target (AVX-512 against AVX2), and with them the last
+    bits of some results, so the same commit can track differently on two such hosts."""
     cpu = platform.processor() or "unknown"
+    fields = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "cpu family", "model") and key not in fields:
+                fields[key] = value.strip()
+            if not line.strip() and fields:
+                break                      # the first processor's block is enough
     except OSError:
         pass
+    cpu = fields.get("model name", cpu)
+    cpu_id = (f"family {fields['cpu family']} model {fields['model']}"
+              if "cpu family" in fields and "model" in fields else None)
+    try:
+        features = np.core._multiarray_umath.__cpu_features__
+        simd = next((t for t in _SIMD if features.get(t)), None)
+    except AttributeError:
+        simd = None
     try:
         load = [round(x, 2) for x in os.getloadavg()]
     except OSError:
         load = None
-    return {"hostname": socket.gethostname(), "cpu": cpu, "cores": os.cpu_count(),
-            "load_average": load, "python": platform.python_version(),
+    return {"hostname": socket.gethostname(), "cpu": cpu, "cpu_id": cpu_id, "simd": simd,
+            "cores": os.cpu_count(), "load_average": load, "python": platform.python_version(),
             "numpy": np.__version__, "platform": platform.platform(),
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
 
@@ -1593,7 +1614,8 @@ def _run_info(seconds) -> dict:
     it took."""
     m = machine_info()
     return {"date": m["date"], "load_average": m["load_average"], "seconds": seconds,
-            "commit": _COMMIT, "host": m["hostname"], "cpu": m["cpu"], "cores": m["cores"]}
+            "commit": _COMMIT, "host": m["hostname"], "cpu": m["cpu"], "cpu_id": m["cpu_id"],
+            "simd": m["simd"], "cores": m["cores"]}
 
 
 def _git_commit() -> str:
@@ -1625,7 +1647,9 @@ def _sections_total(results: dict) -> str:
 
 def _section_run(sec: dict) -> str:
     r = sec.get("run") or {}
-    where = (f" on `{r['host']}` ({r.get('cpu')}, {r.get('cores')} logical cores)"
+    cpu = ", ".join([str(r.get("cpu"))] + [x for x in (r.get("cpu_id"), r.get("simd") and
+                                                     f"numpy SIMD {r['simd']}") if x])
+    where = (f" on `{r['host']}` ({cpu}, {r.get('cores')} logical cores)"
              if r.get("host") else "")
     return (f"Ran {r.get('date', '?')}{where} at commit {r.get('commit', 'unknown')} in "
             f"{_num(r.get('seconds'), '{:.0f}')} s (load average then {r.get('load_average')}); "
