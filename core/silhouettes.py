@@ -323,7 +323,8 @@ def clean_mask(mask, min_blob_area: int = 0, max_hole_area: int = 0, open_radius
         if keep_largest and n > 1:
             keep[:] = False
             keep[1 + np.argmax(area[1:])] = True
-        u = keep[lab].astype(np.uint8)
+        if not keep[1:].all():        # (all kept: the labelled pixels are u itself)
+            u = keep[lab].astype(np.uint8)
     if max_hole_area > 0:
         n, lab, st, _ = cv2.connectedComponentsWithStats(1 - u, connectivity=4)
         H, W = u.shape
@@ -331,7 +332,8 @@ def clean_mask(mask, min_blob_area: int = 0, max_hole_area: int = 0, open_radius
         border = (x == 0) | (y == 0) | (x + w == W) | (y + h == H)
         fill = (area <= max_hole_area) & ~border
         fill[0] = False           # label 0 is the foreground here
-        u = u | fill[lab].astype(np.uint8)
+        if fill.any():
+            u = u | fill[lab].astype(np.uint8)
     return u.astype(bool)
 
 

@@ -143,6 +143,25 @@ def test_frame_sequence_with_offset_and_missing_frame(tmp_path):
     assert expand_pattern("cam{camera}/{frame:05d}.png", "0", 7, 1) == "cam1/00007.png"
 
 
+def test_rgb_read_is_the_channels_reversed_and_contiguous(tmp_path):
+    rng = np.random.default_rng(4)
+    for i, (dtype, ch) in enumerate(((np.uint8, 3), (np.uint8, 4), (np.uint16, 3), (np.uint16, 4))):
+        top = np.iinfo(dtype).max
+        bgr = (rng.random((6, 7, ch)) * top).astype(dtype)
+        cv2.imwrite(str(tmp_path / f"c{i}.png"), bgr)
+        src = FrameSource(f"c{i}.png", root=tmp_path)
+        got = src.read("0", rgb=True)
+        want = bgr[..., [2, 1, 0, 3][:ch]]
+        assert got.dtype == dtype and got.flags["C_CONTIGUOUS"]
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(src.read("0"), bgr)         # as decoded without rgb
+    # dtypes OpenCV does not convert are gathered, also contiguous
+    from elastic_mesh_capture.core.frames import _bgr_to_rgb
+    a = rng.random((5, 4, 3))
+    b = _bgr_to_rgb(a)
+    assert b.flags["C_CONTIGUOUS"] and np.array_equal(b, a[..., ::-1])
+
+
 def test_video_source(tmp_path):
     path = tmp_path / "c0.avi"
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (32, 24))

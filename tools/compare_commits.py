@@ -9,10 +9,13 @@ and, per vertex count, the medians and their ratio (working tree / other commit)
 
 The two trackers share this tree's ``core.capture`` and ``core.frames`` (the frames are read
 once, as this tree reads them, and both must accept the same Camera and Frame objects), so the
-comparison refuses commits where those two modules differ from the working tree.
+comparison refuses commits where those two modules differ from the working tree, unless
+``--allow-shared-diff`` is given: then the other commit runs with this tree's two modules,
+which is sound when they changed in ways its code does not see (how an image is decoded, say;
+the JSON records ``shared_modules_differ``), and a change inside them is not measured.
 
 Usage: .venv/bin/python tools/compare_commits.py COMMIT [--vertices 15000 35000] [--frames 3]
-       [--repeat 2] [--out FILE.json]
+       [--repeat 2] [--out FILE.json] [--allow-shared-diff]
 
 Needs the scale capture rendered into the cache (``./emc bench`` renders it). The frame-0
 mesh at each vertex count is built once with this tree's tracker and reused by both.
@@ -103,6 +106,9 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=3, help="tracked frames per run")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each version")
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--allow-shared-diff", action="store_true",
+                    help="run even when core/capture.py or core/frames.py differ (the other "
+                         "commit then uses this tree's)")
     args = ap.parse_args(argv)
 
     from pkg import load_package
@@ -112,12 +118,16 @@ def main(argv=None) -> int:
     import bench
     from elastic_mesh_capture.core import tracker as new
 
-    changed = subprocess.run(["git", "-C", str(ROOT), "diff", "--quiet", args.commit, "--"]
-                             + [f"core/{m}.py" for m in SHARED]).returncode
-    if changed:
-        print(f"compare_commits: core/{{{','.join(SHARED)}}}.py differ between {args.commit} and "
-              "the working tree; the two trackers cannot share them", file=sys.stderr)
+    differ = [m for m in SHARED if subprocess.run(
+        ["git", "-C", str(ROOT), "diff", "--quiet", args.commit, "--", f"core/{m}.py"]).returncode]
+    if differ and not args.allow_shared_diff:
+        print(f"compare_commits: core/{{{','.join(differ)}}}.py differ between {args.commit} and "
+              "the working tree; the two trackers share them (--allow-shared-diff runs the "
+              "other commit with this tree's)", file=sys.stderr)
         return 2
+    if differ:
+        print(f"compare_commits: {args.commit} runs with this tree's core/"
+              f"{{{','.join(differ)}}}.py", flush=True)
     found = scale_frames("compare_commits", args.frames)
     if found is None:
         return 2
@@ -125,7 +135,8 @@ def main(argv=None) -> int:
     # "commit" is the other version; "working_tree" this one (its HEAD, "+dirty core" when
     # core/ has uncommitted changes)
     out = {"commit": args.commit, "working_tree": bench._COMMIT,
-           "frames": [int(f) for f in frames], "machine": m, "runs": {}}
+           "frames": [int(f) for f in frames], "machine": m, "runs": {},
+           "shared_modules_differ": differ}
     with tempfile.TemporaryDirectory() as tmp:
         tree = Path(tmp) / "other"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-f", str(tree),
