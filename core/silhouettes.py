@@ -44,7 +44,9 @@ def to_float(image) -> np.ndarray:
     if a.dtype == bool:
         return a.astype(np.float32)
     if np.issubdtype(a.dtype, np.integer):
-        return a.astype(np.float32) / np.float32(np.iinfo(a.dtype).max)
+        out = a.astype(np.float32)
+        out /= np.float32(np.iinfo(a.dtype).max)      # in place: one image-sized array, not two
+        return out
     if np.issubdtype(a.dtype, np.floating):
         return a.astype(np.float32, copy=False)
     raise SilhouetteError(f"unsupported image dtype {a.dtype}")

@@ -628,3 +628,30 @@ def test_force_model_refuses_the_topology_of_other_faces(scene):
         ForceModel(F, V, scene, ForceWeights.intra_frame(), topology=other)
     model = ForceModel(F, V, scene, ForceWeights.intra_frame(), topology=M.MeshTopology(F, len(V)))
     assert np.array_equal(model.edges, M.edges(F))
+
+
+def test_rgb_derivatives_are_the_image_and_its_sobel_over_the_silhouette_box():
+    """F_e's 9-channel image: RGB, then its x and y Sobel derivatives / 8, over the mask's box
+    grown by the crop margin, the same values as filtering the whole image."""
+    import cv2
+
+    from elastic_mesh_capture.core.capture import Camera
+    from elastic_mesh_capture.core.forces import photometric as pe
+
+    rng = np.random.default_rng(7)
+    H, W = 120, 160
+    cam = Camera("c", W, H, [[100, 0, W / 2], [0, 100, H / 2], [0, 0, 1]], t=[0, 0, 5])
+    img = rng.random((H, W, 3)).astype(np.float32)
+    for box in ((40, 80, 50, 100), (0, 30, 0, 40), (60, H, 100, W)):    # inside, at corners
+        mask = np.zeros((H, W), bool)
+        mask[box[0]:box[1], box[2]:box[3]] = True
+        out, (x0, y0) = pe._rgb_derivatives(View(cam, img, mask))
+        m = pe._CROP_MARGIN
+        assert (x0, y0) == (max(0, box[2] - m), max(0, box[0] - m))
+        h, w = out.shape[:2]
+        assert (y0 + h, x0 + w) == (min(H, box[1] + m), min(W, box[3] + m))
+        sob = [cv2.Sobel(img, cv2.CV_32F, dx, 1 - dx, ksize=3, scale=1.0 / 8.0,
+                         borderType=cv2.BORDER_REPLICATE) for dx in (1, 0)]
+        want = np.concatenate([img, sob[0], sob[1]], axis=2)[y0:y0 + h, x0:x0 + w]
+        assert out.dtype == np.float32 and out.flags["C_CONTIGUOUS"]
+        np.testing.assert_array_equal(out, want)
