@@ -722,8 +722,9 @@ def silhouette_iou(V, F, camera: Camera, mask, supersample: int = 4,
 
 
 def _binary_mask(mask, camera: Camera):
-    """The mask as (H, W) bool when it holds only 0 and 1 (bool, or integers whose maximum
-    is <= 1, as :func:`_mask_to_float` reads them), else None."""
+    """The mask as (H, W) bool when it holds only 0 and 1 (bool, or integers between 0 and
+    1, which :func:`_mask_to_float` takes as they are), else None (a 0/255 or fractional
+    mask, or the wrong size: the general path scales it or raises the error)."""
     m = np.asarray(mask)
     if m.ndim == 3 and m.shape[2] in (1, 3, 4):
         m = m[..., 0]
