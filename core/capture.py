@@ -261,13 +261,22 @@ def undistort_points(uv, camera: Camera, iterations: int = 20, initial=None,
     else:
         g = np.asarray(initial, dtype=np.float64).reshape(-1, 2)
         x, y = g[:, 0].copy(), g[:, 1].copy()
+    # radial distortion alone (k1, k2, k3: most calibrations): the other terms of the full
+    # model are exact zeros for finite coordinates (a numerator of 1, shifts of 0), so they
+    # are skipped, with the same values (about half of the work of an iteration)
+    radial = not any((p1, p2, k4, k5, k6, s1, s2, s3, s4))
     for _ in range(iterations):
         r2 = x * x + y * y
-        icdist = (1 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
-        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
-        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
-        xn = (x0 - dx) * icdist
-        yn = (y0 - dy) * icdist
+        if radial:
+            icdist = 1.0 / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
+            xn = x0 * icdist
+            yn = y0 * icdist
+        else:
+            icdist = (1 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
+            dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
+            dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
+            xn = (x0 - dx) * icdist
+            yn = (y0 - dy) * icdist
         # fmax skips NaN (points that have none stay NaN without holding the others back)
         step = max(float(np.fmax.reduce(np.abs(xn - x), initial=0.0)),
                    float(np.fmax.reduce(np.abs(yn - y), initial=0.0)))

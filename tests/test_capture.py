@@ -216,3 +216,29 @@ def test_undistort_points_stops_early_and_uses_a_guess():
     out = undistort_points(uv2, cam)
     assert np.all(np.isnan(out[0]))
     np.testing.assert_allclose(out[1:], full[1:], atol=1e-10)
+
+
+def test_radial_only_undistortion_is_the_full_model_bit_for_bit():
+    """With radial coefficients alone the iteration skips the model's zero terms: the values
+    are those of the full formula, to the last bit (and the radial path is taken: a tangential
+    coefficient changes the answer)."""
+    cam = Camera("c", K=[[800, 0, 320], [0, 800, 240], [0, 0, 1]], width=640, height=480,
+                 dist=[-0.25, 0.08, 0.0, 0.0, 0.01])
+    rng = np.random.default_rng(5)
+    uv = rng.uniform([0, 0], [640, 480], (300, 2))
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = cam.dist
+    assert not any((p1, p2, k4, k5, k6, s1, s2, s3, s4))
+    K = cam.K
+    y0 = (uv[:, 1] - K[1, 2]) / K[1, 1]
+    x0 = (uv[:, 0] - K[0, 2] - K[0, 1] * y0) / K[0, 0]
+    x, y = x0.copy(), y0.copy()
+    for _ in range(7):                       # the full model, as it was written
+        r2 = x * x + y * y
+        icdist = (1 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
+        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 * r2
+        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 * r2
+        x, y = (x0 - dx) * icdist, (y0 - dy) * icdist
+    got = undistort_points(uv, cam, iterations=7, tol=-1.0)
+    assert np.array_equal(got, np.stack([x, y], axis=1))
+    tangential = cam.with_(dist=[-0.25, 0.08, 1e-4, 0.0, 0.01])
+    assert not np.array_equal(undistort_points(uv, tangential, iterations=7, tol=-1.0), got)
