@@ -94,6 +94,12 @@ class Camera:
         object.__setattr__(self, "dist", _as_dist(self.dist))
         for a in (self.K, self.R, self.t, self.dist):
             a.setflags(write=False)
+        # derived once (the arrays are read-only): the tracker asks for them thousands of
+        # times per frame
+        center = -self.R.T @ self.t
+        center.setflags(write=False)
+        object.__setattr__(self, "_center", center)
+        object.__setattr__(self, "_has_distortion", bool(np.any(self.dist != 0)))
 
     # -- derived quantities -------------------------------------------------------------
     @property
@@ -118,8 +124,8 @@ class Camera:
 
     @property
     def center(self) -> np.ndarray:
-        """Camera centre in world coordinates, ``-R^T t``."""
-        return -self.R.T @ self.t
+        """Camera centre in world coordinates, ``-R^T t`` (read-only)."""
+        return self._center
 
     @property
     def P(self) -> np.ndarray:
@@ -128,7 +134,7 @@ class Camera:
 
     @property
     def has_distortion(self) -> bool:
-        return bool(np.any(self.dist != 0))
+        return self._has_distortion
 
     def dist_coeffs(self, n: int | None = None) -> np.ndarray:
         """The shortest OpenCV-length coefficient vector (4, 5, 8 or 12) that holds all non-zero terms."""
