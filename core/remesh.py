@@ -45,8 +45,8 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from .mesh import _stable_order, untangle
-from .rowops import cross3, row_norms, unit_rows
-from .threads import worker_count
+from .rowops import cross3, row_all, row_norms, scale_rows, unit_rows
+from .threads import map_threads, worker_count
 
 __all__ = ["target_edge_length", "edge_length_cv", "isotropic_remesh", "closest_points_on_mesh"]
 
@@ -138,25 +138,28 @@ def _closest_on_triangles(p, a, b, c):
     va = d3 * d6 - d5 * d4
     vb = d5 * d2 - d1 * d6
     vc = d1 * d4 - d3 * d2
+    # the regions' points only where they apply, and a row's factor by columns
+    # (core.rowops.scale_rows): the same values as the full-array broadcasts
     with np.errstate(divide="ignore", invalid="ignore"):
         den = va + vb + vc
-        out = a + ab * (vb / den)[:, None] + ac * (vc / den)[:, None]
-        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        out = a + scale_rows(ab, vb / den) + scale_rows(ac, vc / den)
         m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
-        out[m] = (b + (c - b) * w[:, None])[m]
-        w = d2 / (d2 - d6)
+        if m.any():
+            w = (d4[m] - d3[m]) / ((d4[m] - d3[m]) + (d5[m] - d6[m]))
+            out[m] = b[m] + scale_rows(c[m] - b[m], w)
         m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-        out[m] = (a + ac * w[:, None])[m]
+        if m.any():
+            out[m] = a[m] + scale_rows(ac[m], d2[m] / (d2[m] - d6[m]))
         m = (d6 >= 0) & (d5 <= d6)
         out[m] = c[m]
-        v = d1 / (d1 - d3)
         m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-        out[m] = (a + ab * v[:, None])[m]
+        if m.any():
+            out[m] = a[m] + scale_rows(ab[m], d1[m] / (d1[m] - d3[m]))
         m = (d3 >= 0) & (d4 <= d3)
         out[m] = b[m]
         m = (d1 <= 0) & (d2 <= 0)
         out[m] = a[m]
-    bad = ~np.isfinite(out).all(1)
+    bad = ~row_all(np.isfinite(out))
     out[bad] = a[bad]
     return out
 
@@ -170,16 +173,24 @@ class _Surface:
         self.k = min(int(k), len(F))
 
     def project(self, P, k: int | None = None):
+        """The closest point to each point of ``P`` among its ``k`` nearest triangles (by
+        centroid); the points in blocks on the thread pool (each point's answer is its own)."""
         k = self.k if k is None else min(int(k), len(self.F))
         _, idx = self.tree.query(P, k=k, workers=worker_count())
         idx = idx.reshape(len(P), -1)
-        tri = self.F[idx]                                      # (n, k, 3)
-        rp = np.repeat(P, idx.shape[1], axis=0)
-        q = _closest_on_triangles(rp, self.V[tri[..., 0]].reshape(-1, 3),
-                                  self.V[tri[..., 1]].reshape(-1, 3),
-                                  self.V[tri[..., 2]].reshape(-1, 3)).reshape(len(P), -1, 3)
-        d = np.linalg.norm(q - P[:, None], axis=2)
-        return q[np.arange(len(P)), d.argmin(1)]
+        parts = max(1, min(worker_count(), len(P) // 4096))
+        b = np.linspace(0, len(P), parts + 1).astype(np.int64)
+        return np.concatenate(map_threads(lambda i: self._closest(P[b[i]:b[i + 1]],
+                                                                  idx[b[i]:b[i + 1]]),
+                                          range(parts)))
+
+    def _closest(self, P, idx):
+        n, k = idx.shape
+        tri = self.F[idx].reshape(-1, 3)                       # (n k, 3)
+        rp = np.repeat(P, k, axis=0)
+        q = _closest_on_triangles(rp, self.V[tri[:, 0]], self.V[tri[:, 1]], self.V[tri[:, 2]])
+        d = row_norms(q - rp).reshape(n, k)
+        return q.reshape(n, k, 3)[np.arange(n), d.argmin(1)]
 
 
 def closest_points_on_mesh(P, V, F, k: int = 16) -> np.ndarray:
