@@ -16,7 +16,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 from .rowops import column_max, column_min, cross3, row_any, row_norms, unit_rows
-from .threads import map_threads, worker_count
+from .threads import map_blocks, map_threads, worker_count
 
 __all__ = [
     "MeshError", "MeshTopology", "icosphere", "edges", "edge_faces", "vertex_adjacency",
@@ -906,9 +906,8 @@ def _grid_entries(ilo, ihi, dims, faces=None):
     """:func:`_face_cells` of ``faces`` (all when None), the faces split into ranges on the
     thread pool and the entries concatenated in face order (the same arrays)."""
     f = np.arange(len(ilo)) if faces is None else np.asarray(faces, np.int64)
-    parts = _parts(4 * len(f))
-    cuts = np.linspace(0, len(f), parts + 1).astype(np.int64)
-    res = map_threads(lambda k: _face_cells(ilo, ihi, dims, f[cuts[k]:cuts[k + 1]]), range(parts))
+    # (about four grid entries per face)
+    res = map_blocks(lambda a, b: _face_cells(ilo, ihi, dims, f[a:b]), len(f), _MIN_ENTRIES // 4)
     return tuple(np.concatenate([r[q] for r in res]) for q in range(3))
 
 

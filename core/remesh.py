@@ -46,7 +46,7 @@ from scipy.spatial import cKDTree
 
 from .mesh import _stable_order, untangle
 from .rowops import cross3, row_all, row_norms, scale_rows, unit_rows
-from .threads import map_threads, worker_count
+from .threads import map_blocks, worker_count
 
 __all__ = ["target_edge_length", "edge_length_cv", "isotropic_remesh", "closest_points_on_mesh"]
 
@@ -178,11 +178,8 @@ class _Surface:
         k = self.k if k is None else min(int(k), len(self.F))
         _, idx = self.tree.query(P, k=k, workers=worker_count())
         idx = idx.reshape(len(P), -1)
-        parts = max(1, min(worker_count(), len(P) // 4096))
-        b = np.linspace(0, len(P), parts + 1).astype(np.int64)
-        return np.concatenate(map_threads(lambda i: self._closest(P[b[i]:b[i + 1]],
-                                                                  idx[b[i]:b[i + 1]]),
-                                          range(parts)))
+        return np.concatenate(map_blocks(lambda a, b: self._closest(P[a:b], idx[a:b]),
+                                         len(P), 4096))
 
     def _closest(self, P, idx):
         n, k = idx.shape

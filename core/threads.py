@@ -17,8 +17,8 @@ from __future__ import annotations
 import contextlib
 import threading
 
-__all__ = ["blas_threads", "prepare_blas_control", "map_threads", "run_beside", "worker_count",
-           "Prefetch"]
+__all__ = ["blas_threads", "prepare_blas_control", "map_threads", "map_blocks", "run_beside",
+           "worker_count", "Prefetch"]
 
 #: BLAS threads used inside core's hot loops (see the module docstring).
 DEFAULT_BLAS_THREADS = 1
@@ -135,6 +135,16 @@ def map_threads(fn, items) -> list:
         _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="emc-core")
         _POOL_SIZE = n
     return list(_POOL.map(fn, items))
+
+
+def map_blocks(fn, n: int, min_block: int) -> list:
+    """``fn(a, b)`` for contiguous ranges ``a:b`` covering ``range(n)`` in order, one range
+    per worker thread (:func:`map_threads`) but none shorter than ``min_block`` (one range
+    when ``n < 2 min_block``): for row-wise work whose rows do not depend on each other, so
+    that the results concatenated in order are those of one call over all rows."""
+    n = int(n)
+    parts = max(1, min(worker_count(), n // max(1, int(min_block))))
+    return map_threads(lambda k: fn(k * n // parts, (k + 1) * n // parts), range(parts))
 
 
 _BESIDE = None

@@ -293,3 +293,15 @@ def test_the_blender_worker_is_started_after_the_scan_on_the_calling_thread(monk
     worker.thread.join(10)
     assert seen and seen[0] != threading.get_ident()
     assert scans == [threading.get_ident()], "the scan ran on the caller's thread, once"
+
+
+def test_map_blocks_covers_the_rows_in_order_in_blocks_no_shorter_than_asked(monkeypatch):
+    from elastic_mesh_capture.core.threads import map_blocks
+
+    monkeypatch.setenv("EMC_THREADS", "3")
+    assert map_blocks(lambda a, b: (a, b), 7, 4) == [(0, 7)]            # 7 // 4: one block
+    assert map_blocks(lambda a, b: (a, b), 9, 4) == [(0, 4), (4, 9)]
+    assert map_blocks(lambda a, b: (a, b), 100, 1) == [(0, 33), (33, 66), (66, 100)]
+    assert map_blocks(lambda a, b: (a, b), 0, 5) == [(0, 0)]
+    monkeypatch.setenv("EMC_THREADS", "1")
+    assert map_blocks(lambda a, b: (a, b), 100, 1) == [(0, 100)]

@@ -68,9 +68,8 @@ def scale_frames(tool: str, n_frames: int):
         return None
     data = bench.CaptureData(folder, "scale")
     m = bench.machine_info()
-    print(f"machine: {m['hostname']} ({m['cpu']}, {m['cpu_id']}, numpy SIMD {m['simd']}, "
-          f"{m['cores']} logical cores), load average "
-          f"{m['load_average']}, {m['date']}")
+    print(f"machine: {m['hostname']} ({bench._cpu_text(m)}, {m['cores']} logical cores), "
+          f"load average {m['load_average']}, {m['date']}")
     return data, data.frames[:n_frames + 1], m
 
 

@@ -44,7 +44,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..rowops import row_min, row_norms, row_sq, scale_rows
-from ..threads import map_threads, worker_count
+from ..threads import map_blocks
 from . import ForceInputError
 
 __all__ = ["FlowLines", "nearest_points_on_segments", "line_potential", "nearest_lines", "drift_force",
@@ -144,7 +144,7 @@ class FlowLines:
         """Index (n,) of the line nearest to each point of ``q`` (exact segment distance among
         the lines of the ``k`` nearest samples).
 
-        The points are split into one block per worker thread (:func:`core.threads.map_threads`),
+        The points are split into one block per worker thread (:func:`core.threads.map_blocks`),
         each searched whole: the tree query and the segment distances, which are numpy work on
         the block's rows only. Each point's answer does not depend on the split.
 
@@ -172,15 +172,9 @@ class FlowLines:
             q0, lines, margin = held[:3]
             todo = np.flatnonzero(~((margin > 0) & (row_sq(q - q0) < margin * margin)))
         sub = q if todo is None else q[todo]
-        n_blocks = min(worker_count(), max(1, len(sub) // _MIN_BLOCK))
-        if n_blocks <= 1:
-            found, m = self._nearest_block(sub, kk)
-        else:
-            b = np.linspace(0, len(sub), n_blocks + 1).astype(np.int64)
-            parts = map_threads(lambda i: self._nearest_block(sub[b[i]:b[i + 1]], kk),
-                                range(n_blocks))
-            found = np.concatenate([f for f, _ in parts])
-            m = np.concatenate([g for _, g in parts])
+        parts = map_blocks(lambda a, b: self._nearest_block(sub[a:b], kk), len(sub), _MIN_BLOCK)
+        found = np.concatenate([f for f, _ in parts])
+        m = np.concatenate([g for _, g in parts])
         if not reuse:
             return found
         if todo is None:
