@@ -255,12 +255,19 @@ def _split_long(V, F, hi: float, max_rounds: int = 8):
     return V, F
 
 
-def _ring_max(A, x):
-    """max of x over each vertex's closed one-ring."""
-    vals = x[A.indices]
-    out = x.copy()
-    nz = np.diff(A.indptr) > 0
-    red = np.maximum.reduceat(vals, A.indptr[:-1][nz]) if len(vals) else vals
+def _ring_max(A, x, rows):
+    """max of x over the closed one-ring of each of the vertices ``rows`` (sorted, unique),
+    one value per row."""
+    start = A.indptr[rows]
+    count = A.indptr[rows + 1] - start
+    out = x[rows]
+    nz = count > 0
+    if not nz.any():
+        return out
+    start, count = start[nz], count[nz]
+    first = np.cumsum(count) - count              # where each row's ring starts below
+    pos = np.arange(int(count.sum())) + np.repeat(start - first, count)
+    red = np.maximum.reduceat(x[A.indices[pos]], first)
     out[nz] = np.maximum(out[nz], red)
     return out
 
@@ -282,7 +289,10 @@ def _independent(A, n, prio, ends, ring: bool):
         for v in ends:
             np.maximum.at(m, v[idx], prio[idx])
         if ring:
-            m = _ring_max(A, m)
+            # the ring maxima are read only at the live operations' vertices: computed there
+            # alone (the same maxima; the rounds after the first have few operations left)
+            at = np.unique(np.concatenate([v[idx] for v in ends]))
+            m[at] = _ring_max(A, m, at)
         top = np.ones(len(idx), dtype=bool)
         for v in ends:
             top &= prio[idx] == m[v[idx]]

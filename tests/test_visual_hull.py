@@ -264,3 +264,21 @@ def test_remesh_removes_a_pair_its_projection_makes(hull, folding_projection):
     # Everything the repair did not touch keeps its projected position.
     n = st2["untangled"][0]["vertices_moved"]
     assert 0 < np.any(V1 != V2, axis=1).sum() <= n < 0.05 * len(V2)
+
+
+def test_ring_max_is_the_max_over_each_closed_one_ring(hull):
+    """The remesher's independent sets read the one-ring maxima only at the live
+    operations' vertices and compute them there alone."""
+    from elastic_mesh_capture.core import remesh as R
+
+    _, V, F = hull
+    E = R._edges(np.asarray(F, np.int64))[0]
+    n = len(V) + 1                              # one vertex more, with no edge (dead)
+    A = R._adjacency(E, n)
+    x = np.random.default_rng(3).permutation(n).astype(float) - 5.0
+    rows = np.union1d(np.random.default_rng(4).integers(0, n, 200), [n - 1])
+    want = [max(x[r], x[A.indices[A.indptr[r]:A.indptr[r + 1]]].max(initial=-np.inf))
+            for r in rows]
+    got = R._ring_max(A, x, rows)
+    assert np.array_equal(got, want) and got[-1] == x[n - 1] and np.any(got > x[rows])
+    assert R._ring_max(A, x, rows[:0]).shape == (0,)
