@@ -38,7 +38,7 @@ from .rowops import cross3, row_norms
 
 __all__ = [
     "MetricsError", "closest_points_on_mesh", "point_mesh_distance", "points_near_mesh",
-    "sample_surface",
+    "triangle_index", "sample_surface",
     "surface_distance", "Binding", "bind_to_surface", "correspondence_drift", "drift_components",
     "silhouette_coverage", "silhouette_iou", "silhouette_ious", "texture_error",
     "self_intersection_count", "topology_constant", "Stopwatch", "stage_timer",
@@ -370,7 +370,13 @@ def point_mesh_distance(P, V, F, k: int = 16) -> np.ndarray:
     return _TriangleIndex(V, F).query(P, k)[3]
 
 
-def points_near_mesh(P, V, F, distance: float) -> np.ndarray:
+def triangle_index(V, F):
+    """An index of the triangles of mesh ``(V, F)`` for repeated :func:`points_near_mesh`
+    queries (opaque; built once, it saves rebuilding it at every query)."""
+    return _TriangleIndex(*_check_mesh(V, F))
+
+
+def points_near_mesh(P, V, F, distance: float, index=None) -> np.ndarray:
     """Which points lie nearer than ``distance`` to the surface of mesh ``(V, F)``.
 
     The same answer as ``point_mesh_distance(P, V, F) < distance``, for less work: most points
@@ -385,6 +391,8 @@ def points_near_mesh(P, V, F, distance: float) -> np.ndarray:
     F : (m, 3) int32
     distance : float
         World units.
+    index : optional
+        :func:`triangle_index` of ``(V, F)``, when the caller keeps one (the same answer).
 
     Returns
     -------
@@ -396,9 +404,13 @@ def points_near_mesh(P, V, F, distance: float) -> np.ndarray:
     >>> points_near_mesh([[0.2, 0.2, 0.5], [0.2, 0.2, 3.0]], V, F, 1.0).tolist()
     [True, False]
     """
-    V, F = _check_mesh(V, F)
+    if index is None:
+        index = triangle_index(V, F)
+    elif len(index.F) != len(F) or len(index.V) != len(V):
+        raise MetricsError(f"the triangle index has {len(index.V)} vertices and {len(index.F)} "
+                           f"faces, the mesh {len(V)} and {len(F)}")
     P = np.asarray(P, dtype=np.float64).reshape(-1, 3)
-    return _TriangleIndex(V, F).near(P, float(distance))
+    return index.near(P, float(distance))
 
 
 def sample_surface(V, F, n: int, seed: int = 0):

@@ -88,6 +88,7 @@ fraction of the spacing.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -95,7 +96,8 @@ from scipy.spatial import cKDTree
 
 from .rowops import cross3, row_norms
 
-__all__ = ["motion_flow", "hull_support", "point_spacing", "point_normals", "MotionFlowError"]
+__all__ = ["motion_flow", "hull_support", "point_spacing", "point_normals", "FlowTarget",
+           "flow_target", "MotionFlowError"]
 
 
 class MotionFlowError(ValueError):
@@ -208,6 +210,26 @@ def point_normals(P, k: int = 12, tree: cKDTree | None = None) -> np.ndarray:
     C = np.einsum("nki,nkj->nij", Q, Q)
     _, vec = np.linalg.eigh(C)
     return vec[:, :, 0]
+
+
+@dataclass(frozen=True)
+class FlowTarget:
+    """The points a motion flow registers onto, with what the registration computes from
+    them alone: their k-d tree and :func:`point_normals`. Made by :func:`flow_target` and
+    passed to :func:`motion_flow` as ``Y``, so that it can be built ahead (the tracker builds
+    the target of ``t+1`` while reading that frame, beside the deformation of ``t``)."""
+
+    points: np.ndarray       # (M, 3) float64
+    tree: cKDTree
+    normals: np.ndarray      # (M, 3) float64, unoriented
+
+
+def flow_target(Y) -> FlowTarget:
+    """:class:`FlowTarget` of the points ``Y`` (M, 3): the same tree and normals as
+    :func:`motion_flow` builds from an array."""
+    Y = _as_points(Y, "Y")
+    tree = cKDTree(Y)
+    return FlowTarget(Y, tree, point_normals(Y, tree=tree))
 
 
 _IU6 = np.triu_indices(6)
@@ -331,9 +353,10 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
     ----------
     X : (N, 3) float array
         Vertex positions of the mesh at ``t`` (world units).
-    Y : (M, 3) float array
+    Y : (M, 3) float array or FlowTarget
         Vertex positions of the visual hull at ``t+1`` (same units). Need not correspond to
-        ``X`` point by point, nor have the same count.
+        ``X`` point by point, nor have the same count. A :class:`FlowTarget` of them
+        (:func:`flow_target`) gives the same result.
     faces : (m, 3) int array, optional
         Faces of the mesh at ``t``. When given, the fine-scale smoothing follows the mesh's
         edge graph (surface neighbourhoods: limbs touching in space but not on the mesh do not
@@ -412,7 +435,8 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
     """
     t0 = time.perf_counter()
     X = _as_points(X, "X")
-    Y = _as_points(Y, "Y")
+    target = Y if isinstance(Y, FlowTarget) else flow_target(Y)
+    Y = target.points
     if int(iterations) < 1:
         raise MotionFlowError(f"iterations must be >= 1, got {iterations}")
     N, M = len(X), len(Y)
@@ -436,8 +460,7 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
     P_full = sigma_step_full = None
     if faces is not None or np.any(sig < coarse_sigma * h):
         P_full, sigma_step_full = _smoothing_operator(X, faces, smooth_k, h, tree_x)
-    tree_y = cKDTree(Y)
-    NY = point_normals(Y, tree=tree_y)
+    tree_y, NY = target.tree, target.normals
     # the locally rigid fits work in centred, scaled coordinates (conditioning)
     c0 = X.mean(axis=0)
     Yn = (Y - c0) / L
@@ -499,7 +522,8 @@ def motion_flow(X, Y, faces=None, *, iterations: int = 16, sigma_start: float | 
     return X.copy(), X + d, info
 
 
-def hull_support(X, hull_V, hull_F, tolerance: float, inside=None, min_fraction: float = 0.05):
+def hull_support(X, hull_V, hull_F, tolerance: float, inside=None, min_fraction: float = 0.05,
+                 index=None):
     """Which points of ``X`` lie on a visual hull (see "Support" in the module docstring).
 
     Parameters
@@ -518,6 +542,8 @@ def hull_support(X, hull_V, hull_F, tolerance: float, inside=None, min_fraction:
     min_fraction : float
         When fewer than this fraction of the points are on the hull (a hull that does not fit
         the mesh: another frame, a bad mask), None is returned and every point counts.
+    index : optional
+        :func:`core.metrics.triangle_index` of the hull, when the caller keeps one.
 
     Returns
     -------
@@ -534,14 +560,14 @@ def hull_support(X, hull_V, hull_F, tolerance: float, inside=None, min_fraction:
         raise MotionFlowError(f"support tolerance must be > 0, got {tolerance}")
     hull_V, hull_F = np.asarray(hull_V, np.float64), np.asarray(hull_F, np.int32)
     if inside is None:
-        on = points_near_mesh(X, hull_V, hull_F, tolerance)
+        on = points_near_mesh(X, hull_V, hull_F, tolerance, index=index)
     else:
         # only the points inside can lose their support: the others are not measured
         inside = np.asarray(inside, bool)
         if inside.shape != (len(X),):
             raise MotionFlowError(f"inside has shape {inside.shape}, expected ({len(X)},)")
         on = ~inside
-        on[inside] = points_near_mesh(X[inside], hull_V, hull_F, tolerance)
+        on[inside] = points_near_mesh(X[inside], hull_V, hull_F, tolerance, index=index)
     frac = float(on.mean())
     if frac < float(min_fraction):
         return None, frac

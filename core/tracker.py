@@ -61,8 +61,8 @@ from .forces.inertia import local_rotations
 from .forces.smoothness import Springs, springs_for_mesh
 from .initial_mesh import fit_template, initial_mesh
 from .mesh import MeshTopology, is_manifold, vertex_normals
-from .metrics import self_intersection_count, silhouette_iou
-from .motion_flow import hull_support, motion_flow
+from .metrics import self_intersection_count, silhouette_iou, triangle_index
+from .motion_flow import flow_target, hull_support, motion_flow
 from .visibility import render_depths, visible_vertices
 from .threads import Prefetch, blas_threads, map_threads, run_beside
 from .visual_hull import HullError, visual_hull_mesh
@@ -728,8 +728,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
             support, support_info = flow_support(V_t, hull_t, state.frame, settings,
                                                  predicted=2.0 * V_t - state.V_prev,
                                                  hull_next=hull, frame_next=frame)
-            starts, ends, _ = motion_flow(V_t, hull[0], faces=F, support=support,
-                                          damping=settings.flow_damping)
+            starts, ends, _ = motion_flow(V_t, getattr(hull, "target", hull[0]), faces=F,
+                                          support=support, damping=settings.flow_damping)
             stages["motion_flow"] = time.perf_counter() - ts
             flow = (starts, ends)
         if settings.classify_motion and flow is not None:
@@ -888,7 +888,8 @@ def _support_on(X, hull, frame: Frame, voxels: float, settings: TrackerSettings)
     """:func:`core.motion_flow.hull_support` of ``X`` on ``hull`` with a tolerance of
     ``voxels`` voxels of the flow hull."""
     voxel = float(np.ptp(hull[0], axis=0).max()) / settings.flow_hull_resolution
-    return hull_support(X, hull[0], hull[1], voxels * voxel, inside=_inside_silhouettes(X, frame))
+    return hull_support(X, hull[0], hull[1], voxels * voxel, inside=_inside_silhouettes(X, frame),
+                        index=getattr(hull, "triangles", None))
 
 
 def _inside_silhouettes(V, frame: Frame):
@@ -906,9 +907,41 @@ def _inside_silhouettes(V, frame: Frame):
     return inside
 
 
-def flow_hull(frame: Frame, settings: TrackerSettings):
+class FlowHull(tuple):
+    """A frame's flow hull: the pair ``(V, F)``, with what the motion flow and its support
+    compute from the hull alone, made on first use and kept: :attr:`target` (its vertices'
+    k-d tree and normals, :func:`core.motion_flow.flow_target`) and :attr:`triangles` (its
+    triangles' index, :func:`core.metrics.triangle_index`). The hull of ``t+1`` is used as the
+    registration's target and by the support at ``t+1``, then as the hull of ``t`` by the
+    next frame's support; :meth:`prepare` builds both while the frame is read ahead, off the
+    frame's own path."""
+
+    def __new__(cls, V, F):
+        return super().__new__(cls, (V, F))
+
+    def __getnewargs__(self):
+        return tuple(self)
+
+    @property
+    def target(self):
+        if "_target" not in self.__dict__:
+            self._target = flow_target(self[0])
+        return self._target
+
+    @property
+    def triangles(self):
+        if "_triangles" not in self.__dict__:
+            self._triangles = triangle_index(self[0], self[1])
+        return self._triangles
+
+    def prepare(self) -> "FlowHull":
+        self.target, self.triangles      # noqa: B018 (built and kept)
+        return self
+
+
+def flow_hull(frame: Frame, settings: TrackerSettings) -> FlowHull:
     """The coarse visual hull (V, F) of a frame for the motion flow (``flow_hull_resolution``
-    voxels along its longest side, clipped to ``hull_bounds``).
+    voxels along its longest side, clipped to ``hull_bounds``), as a :class:`FlowHull`.
 
     Raises
     ------
@@ -916,10 +949,10 @@ def flow_hull(frame: Frame, settings: TrackerSettings):
         When the hull cannot be carved (named by frame)."""
     masks, rig = _masks_rig(frame)
     try:
-        return visual_hull_mesh(masks, rig, target_vertices=None,
-                                resolution=settings.flow_hull_resolution,
-                                tolerance=settings.hull_tolerance,
-                                bounds=settings.hull_bounds, frame=frame.number)
+        return FlowHull(*visual_hull_mesh(masks, rig, target_vertices=None,
+                                          resolution=settings.flow_hull_resolution,
+                                          tolerance=settings.hull_tolerance,
+                                          bounds=settings.hull_bounds, frame=frame.number))
     except HullError as err:
         raise TrackError(f"frame {frame.number}: visual hull failed: {err}", frame.number) from err
 
@@ -1038,7 +1071,7 @@ def _prepare(observe, number: int, settings: TrackerSettings):
     deformation; the diagnostics' ``read_ahead_seconds``)."""
     t0 = time.perf_counter()
     frame = observe(number)
-    hull = flow_hull(frame, settings) if settings.weights.delta else None
+    hull = flow_hull(frame, settings).prepare() if settings.weights.delta else None
     _prepare_views(frame, settings)
     return frame, hull, time.perf_counter() - t0
 

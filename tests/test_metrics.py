@@ -111,6 +111,12 @@ def test_points_near_mesh_matches_the_exact_distance():
     P = np.array([[0.2, 0.2, 0.099], [0.2, 0.2, 0.101]])
     T = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
     assert MT.points_near_mesh(P, T, [[0, 1, 2]], 0.1).tolist() == [True, False]
+    # an index kept for repeated queries gives the same answers; another mesh's is refused
+    index = MT.triangle_index(T, [[0, 1, 2]])
+    for _ in range(2):
+        assert MT.points_near_mesh(P, T, [[0, 1, 2]], 0.1, index=index).tolist() == [True, False]
+    with pytest.raises(MT.MetricsError, match="the triangle index has 3 vertices and 1 faces"):
+        MT.points_near_mesh(P, V, F, 0.1, index=index)
 
 
 # -- surface distance ------------------------------------------------------------------------

@@ -6,8 +6,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 from elastic_mesh_capture.core.mesh import icosphere
-from elastic_mesh_capture.core.motion_flow import (MotionFlowError, hull_support, motion_flow,
-                                                    point_normals, point_spacing)
+from elastic_mesh_capture.core.motion_flow import (FlowTarget, MotionFlowError, flow_target,
+                                                    hull_support, motion_flow, point_normals,
+                                                    point_spacing)
 
 
 def _surface(n, rng):
@@ -169,6 +170,27 @@ def test_hull_support_keeps_points_outside_the_hull():
         motion_flow(V, V, F, support=np.ones(3))
     with pytest.raises(MotionFlowError, match="zero for every point"):
         motion_flow(V, V, F, support=np.zeros(len(V)))
+
+
+def test_a_target_built_ahead_gives_the_same_flow(clouds):
+    """The tracker builds the target's tree and normals while reading the frame ahead
+    (flow_target): the flow and its support are those from the plain arrays, bit for bit."""
+    from elastic_mesh_capture.core.metrics import triangle_index
+
+    X, Ys, _, _ = clouds
+    Y = _bend(Ys)
+    target = flow_target(Y)
+    assert isinstance(target, FlowTarget) and target.points.shape == Y.shape
+    np.testing.assert_array_equal(target.normals, point_normals(Y))
+    s0, e0, i0 = motion_flow(X, Y, iterations=6)
+    s1, e1, i1 = motion_flow(X, target, iterations=6)
+    assert np.array_equal(s0, s1) and np.array_equal(e0, e1) and i0["residual"] == i1["residual"]
+    assert np.abs(e0 - s0).max() > 0.01                        # the flow does move points
+    V, F = icosphere(3)
+    X2 = np.vstack([V, V[:5] * 0.5])
+    plain = hull_support(X2, V, F, tolerance=0.01)
+    kept = hull_support(X2, V, F, tolerance=0.01, index=triangle_index(V, F))
+    assert np.array_equal(plain[0], kept[0]) and plain[1] == kept[1] and plain[0].min() == 0
 
 
 def test_scales_to_35k_points():

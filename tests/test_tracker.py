@@ -271,6 +271,26 @@ def test_frame_zero_reports_and_removes_pairs_the_hull_remesh_made(capture, fold
     assert tracker.initial_state(frame, _settings())[2]["hull_pairs_repaired"] == 0
 
 
+def test_flow_hull_keeps_what_is_built_from_it(capture):
+    """flow_hull's FlowHull is the pair (V, F); its registration target and triangle index
+    are built once (ahead, by prepare(), on the read-ahead thread) and give the support of
+    the plain pair."""
+    import pickle
+
+    frame = FrameLoader(capture).frame(1)
+    s = _settings()
+    hull = tracker.flow_hull(frame, s)
+    V, F = hull
+    assert len(hull) == 2 and V.shape[1] == 3 and F.shape[1] == 3
+    plain = tracker.flow_support(V[::3] * 0.97, (V, F), frame, s)
+    assert hull.prepare() is hull and hull.target is hull.target and hull.triangles is hull.triangles
+    np.testing.assert_array_equal(hull.target.points, V)
+    kept = tracker.flow_support(V[::3] * 0.97, hull, frame, s)
+    assert np.array_equal(plain[0], kept[0]) and plain[1] == kept[1]
+    again = pickle.loads(pickle.dumps(hull))
+    assert isinstance(again, tracker.FlowHull) and np.array_equal(again[0], V)
+
+
 def test_flow_support_on_the_hull_of_t_plus_1(capture):
     """flow_support_next: a vertex whose predicted position lies deep inside the hull of t+1
     loses its support; on its surface it keeps it; 0 ignores the prediction (0.5, the
