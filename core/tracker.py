@@ -562,18 +562,8 @@ def initial_state(frame: Frame, settings: TrackerSettings, template=None):
 
 def _initial_state(frame: Frame, settings: TrackerSettings, template=None):
     t0 = time.perf_counter()
-    masks, rig = _masks_rig(frame)
     if template is None:
-        try:
-            Vh, Fh, hull_stats = visual_hull_mesh(masks, rig, target_vertices=settings.vertices,
-                                                  resolution=settings.hull_resolution,
-                                                  tolerance=settings.hull_tolerance,
-                                                  bounds=settings.hull_bounds,
-                                                  frame=frame.number, return_stats=True)
-        except HullError as e:
-            raise TrackError(f"frame {frame.number}: visual hull failed: {e}", frame.number) from e
-        t_hull = time.perf_counter() - t0
-        V, F, diag, diag_search = _intra_frame(initial_mesh, Vh, Fh, frame, settings)
+        V, F, diag, diag_search, hull_stats, t_hull = _hull_initial_mesh(frame, settings)
     else:
         Vt, Ft = template
         t_hull = 0.0
@@ -596,6 +586,31 @@ def _initial_state(frame: Frame, settings: TrackerSettings, template=None):
     d["silhouette_iou"] = _frame_iou(V, F, frame, settings.iou_supersample)
     d["self_intersections"] = int(self_intersection_count(V, F))
     return np.asarray(V, np.float64), np.asarray(F, np.int32), d
+
+
+def _hull_initial_mesh(frame: Frame, settings: TrackerSettings):
+    """Frame 0's mesh from its visual hull: the hull remeshed to ``settings.vertices``, then
+    the intra-frame deformation (:func:`_intra_frame`). Returns ``(V, F, diagnostics,
+    diagnostics of the search pass or None, the remesher's stats, seconds of the hull)``.
+
+    The remesher runs on one thread; meanwhile a helper thread builds the per-view images
+    the deformation reads (F_e's RGB derivatives, F_s's contour distances), which the
+    deformation's first iterations would otherwise build (the same images)."""
+    t0 = time.perf_counter()
+    masks, rig = _masks_rig(frame)
+    with Prefetch(lambda _: _prepare_views(frame, settings, gradient=False), [0]) as ahead:
+        try:
+            Vh, Fh, hull_stats = visual_hull_mesh(masks, rig, target_vertices=settings.vertices,
+                                                  resolution=settings.hull_resolution,
+                                                  tolerance=settings.hull_tolerance,
+                                                  bounds=settings.hull_bounds,
+                                                  frame=frame.number, return_stats=True)
+        except HullError as e:
+            raise TrackError(f"frame {frame.number}: visual hull failed: {e}", frame.number) from e
+        t_hull = time.perf_counter() - t0
+        ahead.get(0)
+    V, F, diag, diag_search = _intra_frame(initial_mesh, Vh, Fh, frame, settings)
+    return V, F, diag, diag_search, hull_stats, t_hull
 
 
 def _intra_frame(first, V, F, frame: Frame, settings: TrackerSettings):
@@ -1076,16 +1091,17 @@ def _prepare(observe, number: int, settings: TrackerSettings):
     return frame, hull, time.perf_counter() - t0
 
 
-def _prepare_views(frame: Frame, settings: TrackerSettings) -> None:
+def _prepare_views(frame: Frame, settings: TrackerSettings, gradient: bool = True) -> None:
     """Build the per-view images that the frame's deformation reads (each cached on its
     :class:`core.forces.View` on first use): F_e's RGB derivatives, Eq. (13)'s gradient
-    magnitudes, F_s's contour distances. Done here, on the read-ahead thread, they are off
-    the deformation's path (the same images as built on first use)."""
+    magnitudes (unless ``gradient`` is False: frame 0 has no Eq. (13)), F_s's contour
+    distances. Done here, on the read-ahead thread, they are off the deformation's path
+    (the same images as built on first use)."""
     w = settings.weights
     for view in frame.views:
         if w.alpha:
             _pe.prepare_view(view)
-            if settings.texture_propagation:
+            if gradient and settings.texture_propagation:
                 view.gradient
         if w.beta:
             view.contour_lookup

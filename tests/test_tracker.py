@@ -181,6 +181,31 @@ def test_frame_zero_searches_along_the_normals_before_the_gradient(capture):
         assert abs(np.median(radius) / RADIUS - 1) < 0.06
 
 
+def test_frame_zero_builds_its_view_images_beside_the_remesh(capture, monkeypatch):
+    """Frame 0's per-view images (F_e's RGB derivatives, F_s's contour distances) are built
+    on a helper thread while the hull is remeshed, and the mesh is the same bit for bit as
+    with one thread (where nothing runs beside: the deformation builds them on first use)."""
+    made = {}
+    prepare = tracker._prepare_views
+
+    def spy(frame, settings, gradient=True):
+        made["thread"] = threading.current_thread().name
+        made["gradient"] = gradient
+        return prepare(frame, settings, gradient)
+
+    monkeypatch.setattr(tracker, "_prepare_views", spy)
+    monkeypatch.setenv("EMC_THREADS", "2")
+    frame = FrameLoader(capture).frame(0)
+    V, F, d = tracker.initial_state(frame, _settings())
+    assert made == {"thread": made["thread"], "gradient": False}
+    assert made["thread"].startswith("emc-prefetch")
+    assert all(v.has_cached("contour") and v.has_cached("photometric_rgb_derivatives")
+               for v in frame.views)
+    monkeypatch.setenv("EMC_THREADS", "1")
+    V1, F1, _ = tracker.initial_state(FrameLoader(capture).frame(0), _settings())
+    assert np.array_equal(V, V1) and np.array_equal(F, F1)
+
+
 def test_inertia_turns_with_the_surface_from_the_second_tracked_frame(capture, monkeypatch):
     """inertia_rotation (the default): from the second tracked frame on (the first has no
     q^{t-1}), the rotations of the surface from the mesh of t-1 to that of t are fitted and F_n's

@@ -794,11 +794,12 @@ def load_dome_frame():
 
 def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, args, log=print) -> dict:
     """Issue 3's Done-when: the dome-lkB / dino check, the sample's frame-0 mesh, speed."""
+    import dataclasses
+
     from elastic_mesh_capture.core.capture import Rig
     from elastic_mesh_capture.core.forces.photometric import photometric_energy
-    from elastic_mesh_capture.core.initial_mesh import initial_mesh
     from elastic_mesh_capture.core.forces import Frame, View
-    from elastic_mesh_capture.core.tracker import _intra_frame
+    from elastic_mesh_capture.core.tracker import _hull_initial_mesh
     from elastic_mesh_capture.core.mesh import edge_lengths, vertex_normals
     from elastic_mesh_capture.core.metrics import surface_distance
     from elastic_mesh_capture.core.visibility import visible_vertices
@@ -816,8 +817,6 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
         Vgt = sample.gt(f0)
         rows = {}
         # the iteration cap of the intra-frame deformation is a choice: the default against 150
-        import dataclasses
-
         from elastic_mesh_capture.core.tracker import initial_state
 
         fixed = []
@@ -866,13 +865,14 @@ def bench_issue3(sample: CaptureData | None, sample_run: dict | None, settings, 
         t_hull, ts_hull, vol = _median_time(lambda: hull_mesh(visual_hull(masks, rig, resolution=100)),
                                             args.repeat)
 
+        dome_settings = dataclasses.replace(settings, vertices=20000, hull_resolution=100)
+
         def hull_and_initial():
             # fresh views every run: their cached distance transforms and image derivatives
-            # are part of the cost
+            # are part of the cost. The tracker's frame 0: the hull remeshed, then the
+            # intra-frame deformation (its search pass included)
             fresh = Frame(dome.number, [View(v.camera, v.image, v.mask) for v in dome.views])
-            Vh, Fh = visual_hull_mesh(masks, rig, target_vertices=20000, resolution=100)
-            # the tracker's frame-0 deformation (its search pass included)
-            return _intra_frame(initial_mesh, Vh, Fh, fresh, settings)
+            return _hull_initial_mesh(fresh, dome_settings)[:4]
 
         t_init, ts_init, res = _median_time(hull_and_initial, args.repeat_heavy)
         out["speed"] = {"hull_1pct_seconds": t_hull, "hull_runs": ts_hull,
