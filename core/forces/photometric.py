@@ -664,8 +664,10 @@ def _normal_search(V, normals, views, visible, edge_length, reference, size, spa
     # (one that reaches the background at some offset is left out at all of them)
     ref_count = reference.count if reference is not None else None
     visible = np.zeros_like(vis_in)
-    for c in range(len(views)):
-        visible[_counted(V, normals, views[c], vis_in[:, c], min_cos), c] = True
+    counted = map_threads(lambda c: _counted(V, normals, views[c], vis_in[:, c], min_cos),
+                          range(len(views)))
+    for c, idx in enumerate(counted):
+        visible[idx, c] = True
     # the middle offset first, then the outermost two, where most pairs that fail do
     visible = _search_cameras(V, normals, views, visible, spacing * edge_length, size,
                               [(offs[k],), (offs[0], offs[-1])], normalize, ref_count)
