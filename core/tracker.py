@@ -598,6 +598,8 @@ def _hull_initial_mesh(frame: Frame, settings: TrackerSettings):
     deformation's first iterations would otherwise build (the same images)."""
     t0 = time.perf_counter()
     masks, rig = _masks_rig(frame)
+    # one job on the read-ahead helper (core.threads.Prefetch, keyed 0; with EMC_THREADS=1
+    # get() runs it here instead)
     with Prefetch(lambda _: _prepare_views(frame, settings, gradient=False), [0]) as ahead:
         try:
             Vh, Fh, hull_stats = visual_hull_mesh(masks, rig, target_vertices=settings.vertices,
