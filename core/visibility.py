@@ -42,7 +42,7 @@ import numpy as np
 from .capture import Camera, project_points
 from .mesh import _as_F, _as_V, edge_faces, edges, vertex_adjacency
 from .threads import map_threads
-from .rowops import cross3, row_all, row_norms
+from .rowops import cross3, repeat_index, row_all, row_norms
 
 __all__ = ["render", "render_depth", "render_depths", "render_face_ids", "mesh_silhouette",
            "visible_vertices",
@@ -186,9 +186,10 @@ def _scan(coef, nrow, fidx, W, depth_inv, ids):
     (and the face-index map ``ids`` unless it is None)."""
     (mL0, cL0, mL1, cL1, mL2, cL2, mR0, cR0, mR1, cR1, mR2, cR2,
      bx0, bx1, by0, Az, Bz, Cz) = coef
-    t = np.repeat(np.arange(len(nrow)), nrow)                       # face of each row
+    # (np.repeat would hold the GIL: the cameras are scanned on the thread pool)
+    t = repeat_index(nrow)                                           # face of each row
     first = np.cumsum(nrow) - nrow
-    y = np.repeat(by0 - first, nrow) + np.arange(len(t))
+    y = (by0 - first)[t] + np.arange(len(t))
     lo = np.maximum(np.maximum(mL0[t] * y + cL0[t], mL1[t] * y + cL1[t]), mL2[t] * y + cL2[t])
     hi = np.minimum(np.minimum(mR0[t] * y + cR0[t], mR1[t] * y + cR1[t]), mR2[t] * y + cR2[t])
     xl = np.maximum(np.ceil(lo), bx0[t])
@@ -197,9 +198,9 @@ def _scan(coef, nrow, fidx, W, depth_inv, ids):
     total = int(cnt.sum())
     if total == 0:
         return
-    rows = np.repeat(np.arange(len(t)), cnt)
+    rows = repeat_index(cnt)
     firstp = np.cumsum(cnt) - cnt
-    xs = np.repeat(xl - firstp, cnt) + np.arange(total)
+    xs = (xl - firstp)[rows] + np.arange(total)
     ys = y[rows]
     tt = t[rows]
     zi = (Az[tt] * xs + Bz[tt] * ys + Cz[tt]).astype(np.float32)

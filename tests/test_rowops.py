@@ -100,3 +100,23 @@ def test_unit_rows_match_the_where_form_and_zero_the_rows_without_length():
     u = R.unit_rows(x)
     assert np.array_equal(u, ref) and not np.signbit(u[:3]).any()
     assert np.allclose(np.linalg.norm(u[3:], axis=1), 1.0)
+
+
+@pytest.mark.parametrize("dtype", [np.int64, np.int32, np.uint8])
+def test_repeat_index_is_numpys_repeat_of_the_positions(dtype):
+    rng = np.random.default_rng(4)
+    for n, hi in [(1, 3), (7, 2), (1_000, 5), (20_000, 9)]:
+        c = rng.integers(0, hi, n).astype(dtype)
+        c[:2] = 0                                   # leading and trailing empty segments
+        c[-1] = 0
+        ref = np.repeat(np.arange(n), c)
+        got = R.repeat_index(c)
+        assert np.array_equal(got, ref) and got.dtype == ref.dtype
+        v = rng.standard_normal((n, 3))
+        assert np.array_equal(v[got], np.repeat(v, c, axis=0))
+    assert R.repeat_index([]).tolist() == [] and R.repeat_index([0, 0]).tolist() == []
+    assert R.repeat_index([0, 0, 3, 0]).tolist() == [2, 2, 2]
+    with pytest.raises(ValueError, match="negative"):
+        R.repeat_index([2, -1, 1])
+    with pytest.raises(ValueError, match="1-D"):
+        R.repeat_index([[1, 2]])

@@ -499,12 +499,11 @@ def _patch_values_and_jacobian(V, frames, view: View, idx, spacing, size, normal
     ok = row_all(inside)
     val = _remap(img, u.ravel(), v.ravel()).reshape(k, s, 9)
     if normalize == "zncc":
-        # centre values and derivatives over the patch (the mean as one BLAS product), the
-        # mean repeated per sample so that the subtraction runs over whole rows (a broadcast
-        # over the samples has an inner loop 9 long: 2.5 against 1.8 ms at 12k vertices)
-        flat = val.reshape(k, s * 9)
-        flat -= np.tile(flat @ _patch_mean_matrix(s), (1, s))
-        val = flat.reshape(k, s, 9)
+        # centre values and derivatives over the patch: the mean as one BLAS product, then
+        # subtracted in place, broadcast over the samples (the same float32 differences as
+        # subtracting it np.tile'd per sample; np.tile's repeat holds the GIL and copies:
+        # 0.70 against 2.4 ms for 5,000 patches of 3 x 3, one thread, interleaved medians)
+        val -= (val.reshape(k, s * 9) @ _patch_mean_matrix(s))[:, None, :]
     c = val[..., :3]                                                  # (k, s, 3)
     contrast = np.sqrt(np.einsum("ksc,ksc->k", c, c) / np.float32(3 * s))   # (k,)
     ok &= contrast >= np.float32(MIN_CONTRAST)
