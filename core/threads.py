@@ -15,6 +15,7 @@ does nothing.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import threading
 
 __all__ = ["blas_threads", "prepare_blas_control", "map_threads", "map_blocks", "run_beside",
@@ -119,14 +120,55 @@ def map_threads(fn, items) -> list:
     numpy and OpenCV code that releases the GIL for most of its time, so cameras run in
     parallel on the machine's cores. With one worker (``EMC_THREADS=1``) it is a plain loop.
     Exceptions propagate as from the loop (the first one, in item order). Called from one of
-    the pool's own threads (nested), it is a plain loop too: the outer call's items already
-    keep the workers busy, and a worker waiting for its own pool could wait for ever.
+    the pool's own threads, or from inside ``fn`` (nested), it is a plain loop too: the outer
+    call's items already keep the workers busy, and a worker waiting for its own pool could
+    wait for ever.
+
+    The calling thread takes items too, beside ``worker_count() - 1`` of the pool's threads:
+    each of them takes the next item not yet taken until none is left. That is one task per
+    helper thread rather than one per item, and no thread that only waits: on the 2-core
+    benchmark machine one call's cameras ran on two threads (the caller and one helper)
+    instead of two helpers and a waiting caller, with fewer of the GIL's hand-overs between
+    threads (docs/method.md has the measurement).
     """
-    global _POOL, _POOL_SIZE
     items = list(items)
-    n = worker_count()
-    if n <= 1 or len(items) <= 1 or threading.current_thread().name.startswith("emc-core"):
+    n = min(worker_count(), len(items))
+    if (n <= 1 or getattr(_LOCAL, "mapping", False)
+            or threading.current_thread().name.startswith("emc-core")):
         return [fn(x) for x in items]
+    pool = _pool(worker_count())
+    results = [None] * len(items)
+    failed = {}
+    taken = itertools.count()          # next() on it is atomic under the GIL
+
+    def drain():
+        while not failed:
+            i = next(taken)
+            if i >= len(items):
+                return
+            try:
+                results[i] = fn(items[i])
+            except BaseException as e:   # noqa: BLE001  (re-raised below, in item order)
+                failed[i] = e
+
+    helpers = [pool.submit(drain) for _ in range(n - 1)]
+    _LOCAL.mapping = True
+    try:
+        drain()
+    finally:
+        _LOCAL.mapping = False
+        for h in helpers:
+            h.result()
+    if failed:
+        # the plain loop would have raised the first failing item's error; items after it
+        # may have run here, items before it all ran
+        raise failed[min(failed)]
+    return results
+
+
+def _pool(n: int):
+    """The shared pool of ``n`` threads (made again when ``n`` changes)."""
+    global _POOL, _POOL_SIZE
     if _POOL is None or _POOL_SIZE != n:
         from concurrent.futures import ThreadPoolExecutor
 
@@ -134,7 +176,7 @@ def map_threads(fn, items) -> list:
             _POOL.shutdown(wait=False)
         _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="emc-core")
         _POOL_SIZE = n
-    return list(_POOL.map(fn, items))
+    return _POOL
 
 
 def map_blocks(fn, n: int, min_block: int) -> list:

@@ -43,6 +43,24 @@ def test_map_threads_keeps_order_and_uses_several_threads(monkeypatch):
     assert len(seen) >= 3
 
 
+def test_map_threads_runs_items_on_the_calling_thread_beside_the_helpers(monkeypatch):
+    """With 2 workers: the caller and one helper, each taking the next item until none is
+    left (the barrier passes only if two items run at once, one of them here)."""
+    monkeypatch.setenv("EMC_THREADS", "2")
+    me = threading.get_ident()
+    barrier = threading.Barrier(2, timeout=10)
+    where = {}
+
+    def f(i):
+        where[i] = threading.get_ident()
+        if i < 2:
+            barrier.wait()
+        return -i
+
+    assert threads.map_threads(f, range(9)) == [-i for i in range(9)]
+    assert me in where.values() and len(set(where.values())) == 2
+
+
 def test_map_threads_with_one_worker_is_a_loop_in_this_thread(monkeypatch):
     monkeypatch.setenv("EMC_THREADS", "1")
     me = threading.get_ident()
