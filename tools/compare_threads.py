@@ -1,15 +1,21 @@
 """Same-process comparison of the tracker on one thread (``EMC_THREADS=1``) against the
 default thread count (a benchmark, not a test).
 
-What the thread pool, the read-ahead and ``run_beside`` gain on this machine: both settings
+What the thread pool, the read-ahead and ``run_beside`` gain on this machine: the settings
 track the same frames of the ``scale`` capture from the same frame-0 mesh in one process,
-alternating which goes first (the machines are shared and noisy, so only same-process ratios
-mean much). Prints the seconds and the process CPU time of every tracked frame and, per vertex
-count, the medians, their ratio (one thread / default) and whether the last frame's vertices
-are the same bit for bit (they should be: results never depend on the threads).
+taking turns (the machines are shared and noisy, so only same-process ratios mean much).
+Prints the seconds and the process CPU time of every tracked frame and, per vertex count,
+the medians, their ratios (against the default) and whether the last frame's vertices are the
+same bit for bit (they should be: results never depend on the threads).
+
+The settings: ``default``; ``one`` (``EMC_THREADS=1``: nothing on other threads, the next
+frame read when it is needed); and with ``--read-ahead-only`` also ``read-ahead`` (the pool's
+and ``run_beside``'s work done on the tracking thread, as ``run_beside``'s foreground does
+it, while the read-ahead keeps its thread): what the pool and ``run_beside`` add to the
+read-ahead.
 
 Usage: .venv/bin/python tools/compare_threads.py [--vertices 15000] [--frames 3] [--repeat 2]
-       [--out FILE.json]
+       [--read-ahead-only] [--out FILE.json]
 
 Needs the scale capture rendered into the cache (``./emc bench`` renders it).
 """
@@ -31,6 +37,9 @@ def main(argv=None) -> int:
     ap.add_argument("--vertices", type=int, nargs="+", default=[15000])
     ap.add_argument("--frames", type=int, default=3, help="tracked frames per run")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each setting")
+    ap.add_argument("--read-ahead-only", action="store_true",
+                    help="also track with the pool and run_beside on the tracking thread and "
+                         "the read-ahead on its own")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
 
@@ -40,7 +49,7 @@ def main(argv=None) -> int:
 
     import bench
     from compare_commits import _track, frame0_mesh, scale_frames
-    from elastic_mesh_capture.core import tracker
+    from elastic_mesh_capture.core import threads, tracker
 
     found = scale_frames("compare_threads", args.frames)
     if found is None:
@@ -52,17 +61,19 @@ def main(argv=None) -> int:
         for nv in args.vertices:
             os.environ.pop("EMC_THREADS", None)
             V0, F = frame0_mesh(tracker, data, frames, nv)
-            secs = {"default": [], "one": []}
-            cpu = {"default": [], "one": []}
+            names = ("default", "one") + (("read-ahead",) if args.read_ahead_only else ())
+            secs = {k: [] for k in names}
+            cpu = {k: [] for k in names}
             last = {}
             for rep in range(args.repeat):
-                order = ("default", "one") if rep % 2 == 0 else ("one", "default")
+                order = names[rep % len(names):] + names[:rep % len(names)]
                 for name in order:
                     if name == "one":
                         os.environ["EMC_THREADS"] = "1"
                     else:
                         os.environ.pop("EMC_THREADS", None)
-                    s, d, V = _track(tracker, data, frames, nv, V0, F)
+                    with _read_ahead_only(threads, name == "read-ahead"):
+                        s, d, V = _track(tracker, data, frames, nv, V0, F)
                     secs[name] += s
                     cpu[name] += [x.get("cpu_seconds", float("nan")) for x in d]
                     last.setdefault(name, V)
@@ -71,15 +82,17 @@ def main(argv=None) -> int:
                           + ", ".join(f"{x:.2f}" for x in cpu[name][-len(s):]) + " s", flush=True)
             med = {k: float(np.median(v)) for k, v in secs.items()}
             cmed = {k: float(np.median(v)) for k, v in cpu.items()}
-            ratio = med["one"] / med["default"]
-            same = bool(np.array_equal(last["one"], last["default"]))
-            print(f"{len(V0)} vertices: median {med['one']:.2f} s on one thread against "
-                  f"{med['default']:.2f} s by default, ratio {ratio:.3f}; process CPU per frame "
-                  f"{cmed['one']:.2f} against {cmed['default']:.2f} s; last frame's vertices "
-                  f"{'the same bit for bit' if same else 'differ'}", flush=True)
+            ratios = {k: med[k] / med["default"] for k in names if k != "default"}
+            same = all(np.array_equal(last[k], last["default"]) for k in names)
+            for k, r in ratios.items():
+                print(f"{len(V0)} vertices: median {med[k]:.2f} s ({k}) against "
+                      f"{med['default']:.2f} s by default, ratio {r:.3f}; process CPU per frame "
+                      f"{cmed[k]:.2f} against {cmed['default']:.2f} s", flush=True)
+            print(f"{len(V0)} vertices: last frame's vertices "
+                  f"{'the same bit for bit' if same else 'differ'} in every setting", flush=True)
             out["runs"][str(nv)] = {"vertices": int(len(V0)), "seconds": secs, "cpu_seconds": cpu,
-                                    "median": med, "cpu_median": cmed, "ratio": ratio,
-                                    "same_last_frame": same}
+                                    "median": med, "cpu_median": cmed, "ratio": ratios["one"],
+                                    "ratios": ratios, "same_last_frame": same}
     finally:
         if before is None:
             os.environ.pop("EMC_THREADS", None)
@@ -88,6 +101,38 @@ def main(argv=None) -> int:
     if args.out:
         args.out.write_text(json.dumps(out, indent=1))
     return 0
+
+
+class _read_ahead_only:
+    """With ``on``: the calling thread marked as ``run_beside``'s foreground is (its
+    ``map_threads`` and ``run_beside`` calls run there, one after the other), while a
+    ``Prefetch`` made on it still gets its read-ahead thread. A measurement's switch, not a
+    setting of core's."""
+
+    def __init__(self, threads, on: bool):
+        self.threads, self.on, self.saved = threads, on, None
+
+    def __enter__(self):
+        if self.on:
+            t = self.threads
+            self.saved = t.Prefetch.__init__
+            saved = self.saved
+
+            def init(prefetch, load, items):
+                t._LOCAL.inline = False            # the read-ahead counts the machine's cores
+                try:
+                    saved(prefetch, load, items)
+                finally:
+                    t._LOCAL.inline = True
+            t.Prefetch.__init__ = init
+            t._LOCAL.inline = True
+        return self
+
+    def __exit__(self, *exc):
+        if self.on:
+            self.threads._LOCAL.inline = False
+            self.threads.Prefetch.__init__ = self.saved
+        return False
 
 
 if __name__ == "__main__":
