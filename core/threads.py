@@ -132,11 +132,12 @@ def map_threads(fn, items) -> list:
     threads (docs/method.md has the measurement).
     """
     items = list(items)
-    n = min(worker_count(), len(items))
+    workers = worker_count()
+    n = min(workers, len(items))
     if (n <= 1 or getattr(_LOCAL, "mapping", False)
             or threading.current_thread().name.startswith("emc-core")):
         return [fn(x) for x in items]
-    pool = _pool(worker_count())
+    pool = _pool(workers)
     results = [None] * len(items)
     failed = {}
     taken = itertools.count()          # next() on it is atomic under the GIL
