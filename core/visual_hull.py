@@ -177,8 +177,6 @@ def silhouette_distance(mask, max_distance: float | None = None, crop: bool = Fa
     offset : (int, int)
         ``(x0, y0)`` of the crop's top-left pixel; only returned when ``crop``.
     """
-    import cv2
-
     m = np.asarray(mask, dtype=bool)
     H, W = m.shape
     x0, y0, x1, y1 = 0, 0, W, H
@@ -188,8 +186,7 @@ def silhouette_distance(mask, max_distance: float | None = None, crop: bool = Fa
         x0, x1 = max(xs[0] - g, 0), min(xs[-1] + g + 1, W)
         y0, y1 = max(ys[0] - g, 0), min(ys[-1] + g + 1, H)
     c = m[y0:y1, x0:x1].astype(np.uint8)
-    din = cv2.distanceTransform(c, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    dout = cv2.distanceTransform(1 - c, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    din, dout = _exact_distance(c), _exact_distance(1 - c)
     D = np.where(c > 0, din - 0.5, 0.5 - dout).astype(np.float32)
     if max_distance is not None:
         np.maximum(D, -np.float32(max_distance), out=D)
@@ -200,6 +197,31 @@ def silhouette_distance(mask, max_distance: float | None = None, crop: bool = Fa
     full = np.full((H, W), -np.float32(max_distance), dtype=np.float32)
     full[y0:y1, x0:x1] = D
     return full
+
+
+def _exact_distance(c: np.ndarray) -> np.ndarray:
+    """Euclidean distance (float32) of each pixel of ``c`` (uint8) to its nearest 0 pixel,
+    the same whatever OpenCV's thread count.
+
+    ``cv2.distanceTransform(..., DIST_MASK_PRECISE)`` is exact in its algorithm but not in its
+    last bit: with one OpenCV thread (a machine or container with one CPU, or
+    ``cv2.setNumThreads(1)``) it ran over the whole image at once and 13.6 % of the pixels of
+    the scale capture's masks came out 1 ulp away from the correctly rounded ``sqrt`` of the
+    integer squared distance; with 2, 4 or 8 threads (the image in stripes) every pixel was
+    correctly rounded, the same as ``scipy.ndimage.distance_transform_edt`` (measured ad hoc
+    on OpenCV 4.11, AMD EPYC). Those ulps moved the visual hulls, so a track depended on
+    the CPUs of the machine that ran it. Squaring, rounding to the integer and taking the
+    root again gives the correctly rounded distance from either (the squared distances are
+    integers, and a 1-ulp error moves them by far less than 0.5), for 0.3 ms on top of
+    OpenCV's 1.1 ms for a 631 x 215 crop (scipy's exact transform alone took 4.2 ms).
+    """
+    import cv2
+
+    d = cv2.distanceTransform(c, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float64)
+    np.multiply(d, d, out=d)
+    np.rint(d, out=d)
+    np.sqrt(d, out=d)
+    return d.astype(np.float32)
 
 
 def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -108,6 +108,31 @@ def test_silhouette_distance_sign_and_crop():
     assert np.allclose(Dc[m], D[m]) and Dc.min() == -4
 
 
+@pytest.mark.parametrize("cv_threads", [1, 2, 4])
+def test_silhouette_distance_is_exact_whatever_opencv_threads(cv_threads):
+    # OpenCV's precise distance transform is off by an ulp at many pixels when it runs on
+    # one thread (the image unstriped): the distances must still be the correctly rounded
+    # Euclidean ones, as scipy's exact transform gives them, so that the hull does not
+    # depend on the machine's CPU count
+    import cv2
+    from scipy import ndimage
+
+    yy, xx = np.mgrid[:300, :400]
+    m = ((xx - 150) ** 2 + (yy - 140) ** 2 < 90 ** 2) | ((xx - 280) ** 2 / 3 + (yy - 200) ** 2 < 70 ** 2)
+    m[40:60, 300:390] = True
+    m[120:125, 100:200] = False
+    want = np.where(m, ndimage.distance_transform_edt(m).astype(np.float32) - 0.5,
+                    0.5 - ndimage.distance_transform_edt(~m).astype(np.float32))
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(cv_threads)
+    try:
+        got = silhouette_distance(m)
+    finally:
+        cv2.setNumThreads(before)
+    assert got.dtype == np.float32
+    assert np.array_equal(got, want.astype(np.float32))
+
+
 def test_bounds_contain_the_sphere_and_are_tight(rig, masks):
     lo, hi = hull_bounds(masks, rig)
     assert np.all(lo <= -RADIUS) and np.all(hi >= RADIUS)
