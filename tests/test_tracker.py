@@ -270,15 +270,18 @@ def test_an_unknown_warm_start_is_an_error_naming_the_choices():
 
 
 def test_tracking_does_not_depend_on_the_thread_count(capture, monkeypatch):
-    """Reading ahead (core.threads.Prefetch) and F_e beside the other forces
-    (core.threads.run_beside) change when work is done, never its result."""
+    """Reading ahead (core.threads.Prefetch), the motion flow beside the textures
+    (core.threads.run_beside) and the thread pool change when work is done, never its
+    result: one thread, two, and four (a bigger farm node: the cameras shared among more
+    threads)."""
     loader = FrameLoader(capture)
     runs = {}
-    for n in ("1", "2"):
+    for n in ("1", "2", "4"):
         monkeypatch.setenv("EMC_THREADS", n)
         runs[n] = list(tracker.track(loader.frame, [0, 1, 2], _settings()))
-    for a, b in zip(runs["1"], runs["2"]):
-        assert np.array_equal(a.V, b.V), a.frame
+    for n in ("2", "4"):
+        for a, b in zip(runs["1"], runs[n]):
+            assert np.array_equal(a.V, b.V), (n, a.frame)
     assert "read_ahead_seconds" in runs["2"][2].diagnostics
     assert runs["2"][2].diagnostics["read_ahead_seconds"] > 0
 
