@@ -205,12 +205,13 @@ def _exact_distance(c: np.ndarray) -> np.ndarray:
 
     ``cv2.distanceTransform(..., DIST_MASK_PRECISE)`` is exact in its algorithm but not in its
     last bit: with one OpenCV thread (a machine or container with one CPU, or
-    ``cv2.setNumThreads(1)``) it ran over the whole image at once and 13.6 % of the pixels of
-    the scale capture's masks came out 1 ulp away from the correctly rounded ``sqrt`` of the
-    integer squared distance; with 2, 4 or 8 threads (the image in stripes) every pixel was
-    correctly rounded, the same as ``scipy.ndimage.distance_transform_edt`` (measured ad hoc
-    on OpenCV 4.11, AMD EPYC). Those ulps moved the visual hulls, so a track depended on
-    the CPUs of the machine that ran it. Squaring, rounding to the integer and taking the
+    ``cv2.setNumThreads(1)``) 13.6 % of the pixels of the scale capture's 1024x768 masks came
+    out 1 ulp away from the correctly rounded ``sqrt`` of the integer squared distance, while
+    with 2, 4 or 8 threads every pixel was correctly rounded, the same as
+    ``scipy.ndimage.distance_transform_edt`` (measured ad hoc on OpenCV 4.11, AMD EPYC; the
+    sample's 320x240 masks came out the same either way, likely because OpenCV splits only
+    larger images among its threads). Those ulps moved the visual hulls, so a track depended
+    on the CPUs of the machine that ran it. Squaring, rounding to the integer and taking the
     root again gives the correctly rounded distance from either (the squared distances are
     integers, and a 1-ulp error moves them by far less than 0.5), for 0.3 ms on top of
     OpenCV's 1.1 ms for a 631 x 215 crop (scipy's exact transform alone took 4.2 ms).

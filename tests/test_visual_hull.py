@@ -110,8 +110,8 @@ def test_silhouette_distance_sign_and_crop():
 
 @pytest.mark.parametrize("cv_threads", [1, 2, 4])
 def test_silhouette_distance_is_exact_whatever_opencv_threads(cv_threads):
-    # OpenCV's precise distance transform is off by an ulp at many pixels when it runs on
-    # one thread (the image unstriped): the distances must still be the correctly rounded
+    # OpenCV's precise distance transform is off by an ulp at many pixels of a large enough
+    # image when it runs on one thread: the distances must still be the correctly rounded
     # Euclidean ones, as scipy's exact transform gives them, so that the hull does not
     # depend on the machine's CPU count
     import cv2
