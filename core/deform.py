@@ -291,6 +291,15 @@ class ForceModel:
         calls between return the last evaluation. 1 (the default here) evaluates it at
         every call, as the paper's loop does; the tracker uses 2
         (:class:`core.tracker.TrackerSettings`, where it is measured).
+    photometric_move : float
+        0 (the default) evaluates F_e afresh for every vertex whenever it is evaluated. Above
+        0, an evaluation after the first re-samples only the vertices whose patch could have
+        changed since their own last evaluation: those whose patch moved by more than
+        ``photometric_move`` mean edge lengths (the vertex's displacement plus its normal's
+        turn times the distance to its corner samples, :func:`_patch_corner`) or whose visibility row
+        changed at a refresh. The others keep their last raw F_e and E_e (F_e of a vertex
+        depends only on its own position, normal and C_v, so the re-sampled rows are what a
+        full evaluation gives); the smoothing then runs over the whole field.
     """
 
     def __init__(self, F, rest_V, frame: Frame, weights: ForceWeights | None = None,
@@ -301,7 +310,7 @@ class ForceModel:
                  scale_free_springs: bool = False, photometric_smoothing: int = 2,
                  drift_dead_zone: float = 0.0, drift_normal: bool = False,
                  inertia_rotations=None, photometric_every: int = 1,
-                 topology: MeshTopology | None = None):
+                 topology: MeshTopology | None = None, photometric_move: float = 0.0):
         self.F = np.asarray(F, np.int32)
         rest_V = np.asarray(rest_V, np.float64)
         self.n = len(rest_V)
@@ -334,6 +343,13 @@ class ForceModel:
             raise ValueError(f"photometric_every={photometric_every}: expected 1 or more iterations")
         self._pe_last = None         # (state, F_e, E_e) of F_e's last evaluation
         self._pe_age = 0             # calls of forces() since then, that one included
+        self.photometric_move = float(photometric_move)
+        if not self.photometric_move >= 0.0:
+            raise ValueError(f"photometric_move={photometric_move}: expected 0 or more edge lengths")
+        # photometric_move > 0: per vertex, the raw F_e and E_e of its last evaluation and the
+        # position, normal and visibility row it was evaluated at
+        self._pe_rows = None
+        self.photometric_resampled = []   # vertices re-sampled per evaluation (diagnostics)
         self.drift_dead_zone = float(drift_dead_zone) * self.edge_length
         self.drift_normal = bool(drift_normal)
         self.visibility_kw = dict(visibility or {})
@@ -395,6 +411,35 @@ class ForceModel:
         self._time("refresh", t0)
         return MeshState(vis, contour, ~row_any(vis))
 
+    def _photometric(self, V, normals, state: MeshState):
+        """Raw F_e and E_e at ``V``: every vertex, or with ``photometric_move`` > 0 only those
+        whose patch may have changed since their last evaluation (see the class docstring)."""
+        kw = dict(reference=self.reference, **self.photometric_kw)
+        rows = self._pe_rows
+        if self.photometric_move <= 0.0 or rows is None:
+            Fe, Ee = _pe.photometric_force(V, normals, self.frame.views, state.visible,
+                                           self.edge_length, **kw)
+            if self.photometric_move > 0.0:
+                self._pe_rows = (Fe.copy(), Ee.copy(), V.copy(), np.array(normals, np.float64),
+                                 state.visible.copy())
+                self.photometric_resampled.append(len(V))
+            return Fe, Ee
+        Fe, Ee, at, n_at, vis_at = rows
+        kw_pe = self.photometric_kw
+        corner = _patch_corner(kw_pe.get("size", 3), kw_pe.get("spacing", 0.5))
+        moved = (row_norms(V - at) + corner * self.edge_length * row_norms(normals - n_at)
+                 > self.photometric_move * self.edge_length)
+        moved |= row_any(state.visible != vis_at)
+        idx = np.flatnonzero(moved)
+        self.photometric_resampled.append(len(idx))
+        if len(idx):
+            if self.reference is not None:
+                kw["reference"] = self.reference.rows(idx)
+            Fe[idx], Ee[idx] = _pe.photometric_force(V[idx], normals[idx], self.frame.views,
+                                                     state.visible[idx], self.edge_length, **kw)
+            at[idx], n_at[idx], vis_at[idx] = V[idx], normals[idx], state.visible[idx]
+        return Fe.copy(), Ee.copy()
+
     def forces(self, V, state: MeshState, velocity=None, normals=None) -> tuple[dict, dict]:
         """Raw (unnormalised) forces at ``V``: ``({name: (n, 3)}, extras)`` where extras holds
         ``E_e`` (n,) and ``repulsion_pairs`` when those forces are on. ``normals``: the
@@ -411,9 +456,7 @@ class ForceModel:
                 extra["E_e_reused"] = True      # E_e of an earlier iterate (the energy rule skips it)
                 self._pe_age += 1
             else:
-                out["photometric"], extra["E_e"] = _pe.photometric_force(
-                    V, normals, self.frame.views, state.visible, self.edge_length,
-                    reference=self.reference, **self.photometric_kw)
+                out["photometric"], extra["E_e"] = self._photometric(V, normals, state)
                 if self.photometric_smoothing > 0:
                     out["photometric"] = self.smooth(out["photometric"], self.photometric_smoothing)
                 self._pe_last, self._pe_age = (state, out["photometric"], extra["E_e"]), 1
@@ -472,6 +515,13 @@ class DeformResult:
     energy: list = field(default_factory=list)            # mean E_e per iteration (F_e on)
     stopped_by: str = "max_iterations"    # or "displacement", "plateau", "energy", "callback"
     best_iteration: int | None = None                     # the iterate returned (energy rule)
+
+
+def _patch_corner(size, spacing) -> float:
+    """The distance from a vertex to its patch's corner samples, in mean edge lengths (0.71 for
+    the default 3 x 3 patch 0.5 edges apart): how far a corner moves per unit of the normal's
+    turn (``ForceModel``'s ``photometric_move``)."""
+    return float(spacing) * (int(size) - 1) / 2.0 * 2.0 ** 0.5
 
 
 def _longest_row(d) -> float:

@@ -261,6 +261,10 @@ class TrackerSettings:
     # 0.89, 0.80, 0.87, 0.79, 0.74, against 0.93, 0.94, 0.95, 0.93, 0.88 and 0.78, 0.76,
     # 0.82, 0.81, 0.72 with 2.
     photometric_every: int = 2
+    # F_e re-sampled at an evaluation only for the vertices whose patch moved by more than
+    # this many mean edge lengths since their own last evaluation, or whose visibility changed
+    # (core.deform.ForceModel); 0 re-samples every vertex, as the paper's loop does.
+    photometric_move: float = 0.0
     # Mean edge lengths around a flow line's end where F_d is zero (core.forces.drift). The
     # geometric motion flow is uncertain along the surface by about half the motion; with no
     # dead zone its error is what the mesh drifts by. 3 edge lengths let F_e place vertices
@@ -805,7 +809,8 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
                        photometric_smoothing=settings.photometric_smoothing,
                        drift_dead_zone=settings.drift_dead_zone,
                        drift_normal=settings.drift_normal, inertia_rotations=rotations,
-                       photometric_every=settings.photometric_every, topology=topology)
+                       photometric_every=settings.photometric_every, topology=topology,
+                       photometric_move=settings.photometric_move)
     callback = (lambda it, V, d: bool(cancel.is_set())) if cancel is not None else None
     # warm start (see TrackerSettings.warm_start): the frame's deformation starts from the
     # flow's prediction, through the integrator's fold and contact guards. When the frame

@@ -289,6 +289,61 @@ def test_force_model_evaluates_f_e_at_its_rate(scene):
         ForceModel(F, V, scene, w, photometric_every=0)
 
 
+def test_force_model_resamples_f_e_only_where_patches_moved(scene):
+    """photometric_move > 0: an evaluation re-samples only the vertices whose patch moved
+    more than the threshold (or whose visibility changed); their rows are the full
+    evaluation's, the others keep their last F_e. A threshold no moved vertex stays under
+    gives the full evaluation."""
+    from elastic_mesh_capture.core.deform import ForceModel
+
+    V, F = icosphere(3, 1.02)
+    V2 = V.copy()
+    rng = np.random.default_rng(3)
+    moving = rng.random(len(V)) < 0.3
+    V2[moving] += rng.normal(0.0, 0.01, (int(moving.sum()), 3))
+    w = ForceWeights(alpha=0.2, beta=0.0, gamma=0.0, delta=0.0, epsilon=0.0, zeta=0.0)
+    kw = dict(photometric_smoothing=0)
+
+    def fresh(Vq, state):
+        raw, extra = ForceModel(F, V, scene, w, **kw).forces(Vq, state)
+        return raw["photometric"], extra["E_e"]
+
+    st = ForceModel(F, V, scene, w).refresh(V)
+    full, E_full = fresh(V2, st)
+    # a patch's samples are float32 and BLAS may round a row differently in a smaller batch
+    tol = dict(rtol=0, atol=1e-5 * np.abs(full).max())
+    model = ForceModel(F, V, scene, w, photometric_move=0.05, **kw)
+    first, _ = model.forces(V, st)
+    second, _ = model.forces(V2, st)
+    n_moved = model.photometric_resampled[1]
+    assert model.photometric_resampled[0] == len(V) and 0 < n_moved < len(V)
+    _, _, at, n_at, _ = model._pe_rows
+    resampled = np.all(at == V2, axis=1) & np.all(n_at == vertex_normals(V2, F), axis=1)
+    np.testing.assert_allclose(second["photometric"][resampled], full[resampled], **tol)
+    np.testing.assert_array_equal(second["photometric"][~resampled], first["photometric"][~resampled])
+    assert resampled.sum() >= n_moved
+    # what was kept differs from a full evaluation where a vertex or its 1-ring moved
+    assert not np.allclose(second["photometric"], full, **tol)
+    touched = moving | _ring_of(F, moving)
+    np.testing.assert_allclose(second["photometric"][~touched], full[~touched], **tol)
+    # a threshold of 1e-12 re-samples everything that moved at all: the full evaluation
+    tiny = ForceModel(F, V, scene, w, photometric_move=1e-12, **kw)
+    tiny.forces(V, st)
+    again, extra = tiny.forces(V2, st)
+    np.testing.assert_allclose(again["photometric"], full, **tol)
+    np.testing.assert_allclose(extra["E_e"], E_full, rtol=0, atol=1e-6 * E_full.max())
+    with pytest.raises(ValueError, match="photometric_move=-1: expected 0 or more"):
+        ForceModel(F, V, scene, w, photometric_move=-1)
+
+
+def _ring_of(F, mask):
+    """The vertices sharing a face with one in ``mask``."""
+    out = np.zeros_like(mask)
+    hit = mask[F].any(axis=1)
+    out[F[hit].ravel()] = True
+    return out
+
+
 def test_local_rotations_of_a_translation_or_standstill_are_identity():
     V, F = icosphere(2)
     N2 = ring_neighbourhood(edges(F), len(V), 2)

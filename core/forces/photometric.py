@@ -138,6 +138,10 @@ class TextureStats:
         w = float(weight)
         return TextureStats(self.count * w, self.sum * w, self.sumsq * w)
 
+    def rows(self, idx) -> "TextureStats":
+        """The sums of the vertices ``idx`` only (an index or boolean array)."""
+        return TextureStats(self.count[idx], self.sum[idx], self.sumsq[idx])
+
     def combined(self, other: "TextureStats") -> "TextureStats":
         """The textures of both (per vertex)."""
         return TextureStats(self.count + other.count, self.sum + other.sum,
