@@ -237,6 +237,7 @@ class EMC_PT_track_settings(_Stage, bpy.types.Panel):
         col.prop(t, "anchor_weight")
         col.prop(t, "inertia_rotation")
         col.prop(t, "photometric_every")
+        col.prop(t, "photometric_move")
         col = layout.column(align=True)
         col.prop(t, "texture_propagation")
         sub = col.column(align=True)

@@ -221,6 +221,13 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
                     "in between; 1 evaluates it at every iteration, as the paper does (slower, "
                     "about as accurate)",
         default=2, min=1, soft_max=4)
+    photometric_move: FloatProperty(
+        name="Photometric Move",
+        description="At each evaluation of the photometric force, sample again only the "
+                    "vertices whose texture patch moved by more than this many edge lengths "
+                    "since their last sampling (or whose visibility changed), and keep the "
+                    "others' force; 0 samples every vertex, as the paper does (slower)",
+        default=0.1, min=0.0, soft_max=0.5, precision=3)
     warm_start: BoolProperty(
         name="Start From Motion Flow",
         description="Start each frame's deformation at the motion flow's prediction instead of "
@@ -414,6 +421,7 @@ def tracker_settings(settings, root=None):
         visibility_erode=int(t.visibility_erode), drift_normal=bool(t.drift_normal),
         warm_start="flow" if t.warm_start else "none", anchor_weight=_f(t.anchor_weight),
         inertia_rotation=bool(t.inertia_rotation), photometric_every=int(t.photometric_every),
+        photometric_move=_f(t.photometric_move),
         hull_bounds=volume_bounds(i.volume, root) if i.volume is not None else None,
         visibility_scale=_f(t.visibility_scale), classify_motion=bool(t.classify_motion),
         stiffen=_f(t.stiffen), texture_propagation=bool(t.texture_propagation),
