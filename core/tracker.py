@@ -271,7 +271,10 @@ class TrackerSettings:
     # vertex evaluations were made (the rest reused) and F_e's stage took 0.58 s per frame
     # against 0.98 s (0.05: 62 %, 0.76 s), the frames 0.91 of the time (1.06 with 0.05, the
     # host's noise; ad hoc at 39b00d1, scale capture, 4 frames three times each, the values
-    # taking turns in one process). Tracking,
+    # taking turns in one process). Against 39b00d1 (this option at 0) in one process
+    # (tools/compare_commits.py, docs/benchmarks/experiments/compare_39b00d1_move.json):
+    # frames 0.955 of the time at 14,723 vertices and 0.948 at 34,123, F_e's stage 0.72
+    # against 1.09 s and 1.37 against 2.14 s per frame. Tracking,
     # from the bench's frame-0 meshes (ad hoc at 39b00d1, ./emc bench --captures
     # sample,kimono,crossing --skip-ablations --skip-variants --skip-issue3 --skip-speed
     # --set photometric_move=V), worst-frame mean drift (%) of the unjittered start and the
