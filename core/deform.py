@@ -296,8 +296,8 @@ class ForceModel:
         0, an evaluation after the first re-samples only the vertices whose patch could have
         changed since their own last evaluation: those whose patch moved by more than
         ``photometric_move`` mean edge lengths (the vertex's displacement plus its normal's
-        turn times the distance to its corner samples, :func:`_patch_corner`) or whose visibility row
-        changed at a refresh. The others keep their last raw F_e and E_e (F_e of a vertex
+        turn times the distance to its corner samples, :func:`_patch_corner`) or whose
+        visibility row changed at a refresh. The others keep their last raw F_e and E_e (F_e of a vertex
         depends only on its own position, normal and C_v, so the re-sampled rows are what a
         full evaluation gives); the smoothing then runs over the whole field.
     """
@@ -422,7 +422,7 @@ class ForceModel:
             if self.photometric_move > 0.0:
                 self._pe_rows = (Fe.copy(), Ee.copy(), V.copy(), np.array(normals, np.float64),
                                  state.visible.copy())
-                self.photometric_resampled.append(len(V))
+            self.photometric_resampled.append(len(V))
             return Fe, Ee
         Fe, Ee, at, n_at, vis_at = rows
         kw_pe = self.photometric_kw

@@ -861,6 +861,7 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
             "first_frame_textured": (int(np.count_nonzero(state.anchor(e).count))
                                      if state.anchor is not None and w.alpha else 0),
             "repulsion_pairs": int(res.extras.get("repulsion_pairs", 0) or 0),
+            "photometric_resampled": _resampled_fraction(model.photometric_resampled, len(V_t)),
             "contact_guard": res.contacts,
             "cameras": [c.name for c in frame.cameras],
             "silhouette_iou": _frame_iou(res.V, F, frame, settings.iou_supersample,
@@ -875,6 +876,15 @@ def _track_frame(state: _State, frame: Frame, settings: TrackerSettings, springs
     # frame included): cpu_seconds / seconds is how many cores the frame kept busy
     diag["cpu_seconds"] = time.process_time() - c0
     return FrameResult(int(frame.number), res.V, diag, flow_hull=hull)
+
+
+def _resampled_fraction(counts, n_vertices: int) -> dict:
+    """F_e's samplings over a frame: evaluations, vertices re-sampled, and their fraction of
+    what re-sampling every vertex at every evaluation costs (1.0 with ``photometric_move=0``)."""
+    total = int(sum(counts))
+    n = len(counts)
+    return {"evaluations": n, "vertices": total,
+            "fraction": float(total / (n * n_vertices)) if n and n_vertices else 0.0}
 
 
 def flow_support(V_t, hull_t, frame_t: Frame | None, settings: TrackerSettings,

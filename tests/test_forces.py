@@ -332,6 +332,11 @@ def test_force_model_resamples_f_e_only_where_patches_moved(scene):
     again, extra = tiny.forces(V2, st)
     np.testing.assert_allclose(again["photometric"], full, **tol)
     np.testing.assert_allclose(extra["E_e"], E_full, rtol=0, atol=1e-6 * E_full.max())
+    # off (0): every evaluation samples every vertex, and the count says so
+    off = ForceModel(F, V, scene, w, **kw)
+    off.forces(V, st)
+    off.forces(V2, st)
+    assert off.photometric_resampled == [len(V), len(V)]
     with pytest.raises(ValueError, match="photometric_move=-1: expected 0 or more"):
         ForceModel(F, V, scene, w, photometric_move=-1)
 

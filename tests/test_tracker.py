@@ -48,6 +48,13 @@ def test_track_follows_the_sphere_with_constant_topology(capture):
     for key in ("iterations", "force_means", "rigid_clusters", "textured_vertices",
                 "repulsion_pairs", "stage_seconds", "seconds", "cpu_seconds"):
         assert key in results[1].diagnostics
+    # F_e's samplings: the first evaluation of a frame samples every vertex, later ones only
+    # where a patch moved (photometric_move > 0 by default), so the fraction is below 1
+    for r in results[1:]:
+        pr = r.diagnostics["photometric_resampled"]
+        assert pr["evaluations"] >= 2 and pr["vertices"] >= len(r.V), pr
+        assert pr["vertices"] / (pr["evaluations"] * len(r.V)) == pytest.approx(pr["fraction"])
+        assert 0 < pr["fraction"] < 1, pr
     # the process's CPU time over a frame: positive, and at most every core busy the whole time
     d = results[1].diagnostics
     assert 0 < d["cpu_seconds"] <= (os.cpu_count() or 1) * d["seconds"] * 1.05 + 0.05
