@@ -297,9 +297,9 @@ class ForceModel:
         changed since their own last evaluation: those whose patch moved by more than
         ``photometric_move`` mean edge lengths (the vertex's displacement plus its normal's
         turn times the distance to its corner samples, :func:`_patch_corner`) or whose
-        visibility row changed at a refresh. The others keep their last raw F_e and E_e (F_e of a vertex
-        depends only on its own position, normal and C_v, so the re-sampled rows are what a
-        full evaluation gives); the smoothing then runs over the whole field.
+        visibility row changed at a refresh. The others keep their last raw F_e and E_e (F_e
+        of a vertex depends only on its own position, normal and C_v, so the re-sampled rows
+        are what a full evaluation gives); the smoothing then runs over the whole field.
     """
 
     def __init__(self, F, rest_V, frame: Frame, weights: ForceWeights | None = None,
