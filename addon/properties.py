@@ -226,8 +226,9 @@ class EMC_PG_tracking(bpy.types.PropertyGroup):
         description="At each evaluation of the photometric force, sample again only the "
                     "vertices whose texture patch moved by more than this many edge lengths "
                     "since their last sampling (or whose visibility changed), and keep the "
-                    "others' force; 0 samples every vertex, as the paper does (slower)",
-        default=0.1, min=0.0, soft_max=0.5, precision=3)
+                    "others' force; 0 samples every vertex, as the paper does (about 5 % "
+                    "slower than 0.1, with a lower texture error)",
+        default=0.0, min=0.0, soft_max=0.5, precision=3)
     warm_start: BoolProperty(
         name="Start From Motion Flow",
         description="Start each frame's deformation at the motion flow's prediction instead of "

@@ -265,7 +265,7 @@ class TrackerSettings:
     # this many mean edge lengths since their own last evaluation (the vertex's displacement
     # plus its normal's turn times the distance to the patch's corners), or whose visibility
     # changed (core.deform.ForceModel); the others keep their last F_e. 0 re-samples every
-    # vertex, as the paper's loop does. A vertex's patch spans one edge and moves by 0.005 to
+    # vertex, as the paper's loop does, and is the default. A vertex's patch spans one edge and moves by 0.005 to
     # 0.1 edges between two evaluations late in a frame (median; scale capture at 14,723
     # vertices), so most of them are sampled again where they were. With 0.1, 48 % of the
     # vertex evaluations were made (the rest reused) and F_e's stage took 0.58 s per frame
@@ -285,8 +285,16 @@ class TrackerSettings:
     # the sample 0.64 -> 0.63 -> 0.62. The minimum IoU stayed 0.954 or more (0.941 at 0.05
     # from the ground truth, where 0 gave 0.951). The texture error rose with 0.1 on the sample
     # (179 against 166) and crossing-full (120 against 115), not on kimono-full (319 each).
-    # BENCHMARKS.md's variant "F_e re-sampled at every vertex" is 0.
-    photometric_move: float = 0.1
+    # The ablations (kimono-full, frames 0-4, AMD EPYC family 25 host at 9507e58) settle it:
+    # with 0.1 the full model's texture error was 306.2 against 298.9 with Eq. (14) off, so
+    # the paper's (14) claim did not reproduce; with 0 it is 286.0 against 316.6, and it does
+    # (docs/benchmarks/experiments/ablations_photometric_move0{,1}_9507e58.json). On that
+    # host the whole captures' worst-frame drift was 0.62, 0.89, 0.75 % with 0 against 0.68,
+    # 0.90, 0.74 % with 0.1 (sample, kimono-full, crossing-full). Five per cent of a frame's
+    # time does not pay for a texture error 7 % higher, so 0 is the default and 0.1 a
+    # setting for quicker runs (BENCHMARKS.md's variant "F_e re-sampled only where a patch
+    # moved").
+    photometric_move: float = 0.0
     # Mean edge lengths around a flow line's end where F_d is zero (core.forces.drift). The
     # geometric motion flow is uncertain along the surface by about half the motion; with no
     # dead zone its error is what the mesh drifts by. 3 edge lengths let F_e place vertices

@@ -129,7 +129,7 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     e.tracking.flow_support, e.tracking.drift_normal = 0.0, False
     e.tracking.warm_start, e.tracking.anchor_weight = False, 1.5
     e.tracking.inertia_rotation, e.tracking.photometric_every = False, 1
-    e.tracking.photometric_move = 0.0
+    e.tracking.photometric_move = 0.25
     e.initial.normal_search, e.initial.normal_search_steps = 0.0, 6
     e.initial.photometric_every = 2
     e.tracking.flow_support_next, e.tracking.visibility_erode = 0.25, 0
@@ -143,7 +143,7 @@ def test_properties_have_tooltips_and_core_defaults(addon):
     assert (s.initial_search_steps, s.initial_photometric_every) == (6, 2)
     assert s.inertia_rotation is False and TrackerSettings().inertia_rotation is True
     assert s.photometric_every == 1 and TrackerSettings().photometric_every == 2
-    assert s.photometric_move == 0.0 and TrackerSettings().photometric_move == 0.1
+    assert s.photometric_move == 0.25 and TrackerSettings().photometric_move == 0.0
     assert (s.flow_support_next, s.visibility_erode) == (0.25, 0)
     assert TrackerSettings().flow_support_next == 0.5
     assert TrackerSettings().visibility_erode == 1

@@ -31,7 +31,8 @@ def _settings(**kw):
 
 def test_track_follows_the_sphere_with_constant_topology(capture):
     loader = FrameLoader(capture)
-    results = list(tracker.track(loader.frame, [0, 1, 2], _settings()))
+    # F_e re-sampled only where a patch moved (off by default), to track with it end to end
+    results = list(tracker.track(loader.frame, [0, 1, 2], _settings(photometric_move=0.1)))
     assert [r.frame for r in results] == [0, 1, 2]
     F = results[0].faces
     assert F is not None and F.dtype == np.int32 and all(r.faces is None for r in results[1:])
@@ -49,7 +50,7 @@ def test_track_follows_the_sphere_with_constant_topology(capture):
                 "repulsion_pairs", "stage_seconds", "seconds", "cpu_seconds"):
         assert key in results[1].diagnostics
     # F_e's samplings: the first evaluation of a frame samples every vertex, later ones only
-    # where a patch moved (photometric_move > 0 by default), so the fraction is below 1
+    # where a patch moved (photometric_move > 0 here), so the fraction is below 1
     for r in results[1:]:
         pr = r.diagnostics["photometric_resampled"]
         assert pr["evaluations"] >= 2 and pr["vertices"] >= len(r.V), pr
@@ -147,6 +148,8 @@ def test_first_frame_textures_join_eq3_and_survive_a_resume(capture, tmp_path):
     assert all(r.diagnostics["first_frame_textured"] == 0 for r in plain[1:])
     n = len(anchored[0].V)
     assert all(0.3 * n < r.diagnostics["first_frame_textured"] <= n for r in anchored[1:])
+    # by default (photometric_move 0) every evaluation of F_e samples every vertex
+    assert all(r.diagnostics["photometric_resampled"]["fraction"] == 1.0 for r in anchored[1:])
     assert np.abs(plain[2].V - anchored[2].V).max() > 1e-3
     # interrupted after frame 1, then resumed
     out = tmp_path / "track.npz"

@@ -614,7 +614,7 @@ CAPTURE_VARIANTS = {
     "the paper's Eq. (3): no first-frame textures": ["anchor_weight=0"],
     "the paper's Eq. (10): inertia along straight lines": ["inertia_rotation=off"],
     "the paper's loop: F_e at every iteration": ["photometric_every=1", "photometric_move=0"],
-    "F_e re-sampled at every vertex": ["photometric_move=0"],
+    "F_e re-sampled only where a patch moved": ["photometric_move=0.1"],
     "the paper's C_v: no erosion": ["visibility_erode=0"],
     "no flow support at t+1": ["flow_support_next=0"],
 }
