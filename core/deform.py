@@ -349,6 +349,9 @@ class ForceModel:
         # photometric_move > 0: per vertex, the raw F_e and E_e of its last evaluation and the
         # position, normal and visibility row it was evaluated at
         self._pe_rows = None
+        # how far a patch corner moves per unit of the normal's turn, in edge lengths
+        self._pe_corner = _patch_corner(self.photometric_kw.get("size", 3),
+                                        self.photometric_kw.get("spacing", 0.5))
         self.photometric_resampled = []   # vertices re-sampled per evaluation (diagnostics)
         self.drift_dead_zone = float(drift_dead_zone) * self.edge_length
         self.drift_normal = bool(drift_normal)
@@ -425,9 +428,7 @@ class ForceModel:
             self.photometric_resampled.append(len(V))
             return Fe, Ee
         Fe, Ee, at, n_at, vis_at = rows
-        kw_pe = self.photometric_kw
-        corner = _patch_corner(kw_pe.get("size", 3), kw_pe.get("spacing", 0.5))
-        moved = (row_norms(V - at) + corner * self.edge_length * row_norms(normals - n_at)
+        moved = (row_norms(V - at) + self._pe_corner * self.edge_length * row_norms(normals - n_at)
                  > self.photometric_move * self.edge_length)
         moved |= row_any(state.visible != vis_at)
         idx = np.flatnonzero(moved)

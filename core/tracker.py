@@ -265,9 +265,9 @@ class TrackerSettings:
     # this many mean edge lengths since their own last evaluation (the vertex's displacement
     # plus its normal's turn times the distance to the patch's corners), or whose visibility
     # changed (core.deform.ForceModel); the others keep their last F_e. 0 re-samples every
-    # vertex, as the paper's loop does, and is the default. A vertex's patch spans one edge and moves by 0.005 to
-    # 0.1 edges between two evaluations late in a frame (median; scale capture at 14,723
-    # vertices), so most of them are sampled again where they were. With 0.1, 48 % of the
+    # vertex, as the paper's loop does, and is the default. A vertex's patch spans one edge
+    # and moves by 0.005 to 0.1 edges between two evaluations late in a frame (median; scale
+    # capture at 14,723 vertices), so most of them are sampled again where they were. With 0.1, 48 % of the
     # vertex evaluations were made (the rest reused) and F_e's stage took 0.58 s per frame
     # against 0.98 s (0.05: 62 %, 0.76 s), the frames 0.91 of the time (1.06 with 0.05, the
     # host's noise; ad hoc at 39b00d1, scale capture, 4 frames three times each, the values
