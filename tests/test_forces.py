@@ -9,7 +9,7 @@ from elastic_mesh_capture.core.forces.drift import drift_force, line_potential, 
 from elastic_mesh_capture.core.forces.inertia import inertia_force, local_rotations, predict
 from elastic_mesh_capture.core.forces.photometric import photometric_energy, photometric_force
 from elastic_mesh_capture.core.forces.repulsive import repulsive_force, ring_neighbourhood
-from elastic_mesh_capture.core.forces.silhouette import silhouette_force
+from elastic_mesh_capture.core.forces.silhouette import silhouette_force, silhouette_offsets
 from elastic_mesh_capture.core.forces.smoothness import (smoothness_force, spring_energy,
                                                          springs_for_mesh)
 from elastic_mesh_capture.core.mesh import edges, icosphere, vertex_normals
@@ -473,6 +473,37 @@ def test_silhouette_pushes_contour_generators_out_to_a_bigger_disk(scene, sphere
     cg2 = np.stack([contour_generators(V2, F, c) for c in scene.cameras], 1)
     fn2 = np.einsum("ij,ij->i", silhouette_force(V2, N2, scene.views, cg2, vis2), N2)
     assert np.mean(fn2[(cg2 & vis2).any(1)] < 0) > 0.95
+
+
+def test_silhouette_force_over_all_views_is_the_sum_of_each_views_offsets(sphere3):
+    # silhouette_force works on every view's rows at once; each view's share must be what
+    # silhouette_offsets gives for that view alone, bit for bit, with cameras of different
+    # sizes and distortions (undistortion is done view by view)
+    from _sphere_scene import render_sphere, ring_cameras
+    from elastic_mesh_capture.core.capture import Camera
+
+    cams = []
+    for i, c in enumerate(ring_cameras(6, width=160, height=120)):
+        w, h = (160, 120) if i % 2 else (200, 150)
+        K = c.K.copy()
+        K[0, 2], K[1, 2] = (w - 1) / 2, (h - 1) / 2
+        dist = [0.0] * 5 if i % 3 == 0 else [-0.2 + 0.05 * i, 0.03, 0.001 * i, -0.002, 0.0]
+        cams.append(Camera(c.name, w, h, K, dist, c.R, c.t))
+    views = [View(c, *render_sphere(c, 1.0)) for c in cams]
+    V, F = sphere3
+    V = 0.95 * V
+    N = vertex_normals(V, F)
+    vis = visible_vertices(V, F, cams)
+    cg = np.stack([contour_generators(V, F, c) for c in cams], 1)
+    got = silhouette_force(V, N, views, cg, vis)
+    want = np.zeros_like(V)
+    for c, view in enumerate(views):
+        idx = np.flatnonzero(cg[:, c] & vis[:, c])
+        if len(idx):
+            _, d = silhouette_offsets(V, view, idx)
+            want[idx] += np.einsum("ij,ij->i", N[idx], d)[:, None] * N[idx]
+    assert np.abs(want).max() > 0 and (cg & vis).any(0).sum() == len(views)
+    assert np.array_equal(got, want)
 
 
 # -- photometric -----------------------------------------------------------------------------

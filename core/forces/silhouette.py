@@ -47,17 +47,46 @@ def silhouette_offsets(V, view: View, idx, tolerance: float = 0.75):
     d : (k, 3) float64
         World-space displacement at the vertex's depth.
     """
-    cam = view.camera
-    X = np.asarray(V, np.float64)[idx]
-    uv = cam.project(X)
-    z = cam.depth(X)
-    H, W = view.mask.shape
+    idx = np.asarray(idx, np.intp)
+    w, d = _offsets(np.asarray(V, np.float64), [view], [idx], tolerance)
+    return w, d
+
+
+def _offsets(V, views, idxs, tolerance):
+    """:func:`silhouette_offsets` of several views at once: ``(w, d)`` with the rows of
+    ``idxs[0]`` in ``views[0]`` first, then those of the next view, and so on.
+
+    What needs the camera (projection, the contour lookup, undistortion, back-projection)
+    is done view by view; the element-wise arithmetic between runs once over all the views'
+    rows. Each row gets the same operations as in a view of its own, so the result is the
+    same bit for bit. A view's own share is a few hundred contour vertices, where numpy's
+    per-call cost is most of the work: on the scale capture (15 views, 14,723 vertices) one
+    evaluation took 10.7 ms view by view (line profile of a tracked frame)."""
+    X = V[np.concatenate(idxs)] if len(idxs) > 1 else V[idxs[0]]
+    n_rows = [len(i) for i in idxs]
+    cuts = np.cumsum([0] + n_rows)
+    uv = np.empty((len(X), 2))
+    z = np.empty(len(X))
+    Xc0 = np.empty((len(X), 3))
+    lim = np.empty((len(X), 2))                    # (W - 1, H - 1) of each row's view
+    for view, a, b in zip(views, cuts[:-1], cuts[1:]):
+        cam = view.camera
+        uv[a:b] = cam.project(X[a:b])
+        z[a:b] = cam.depth(X[a:b])
+        Xc0[a:b] = cam.to_camera(X[a:b])
+        H, W = view.mask.shape
+        lim[a:b] = (W - 1, H - 1)
     ok = np.all(np.isfinite(uv), axis=1) & (z > 0)
-    px = np.clip(np.rint(np.nan_to_num(uv[:, 0])), 0, W - 1).astype(np.int64)
-    py = np.clip(np.rint(np.nan_to_num(uv[:, 1])), 0, H - 1).astype(np.int64)
-    ok &= (uv[:, 0] >= -0.5) & (uv[:, 0] <= W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= H - 0.5)
-    near, dist = view.contour_at(px, py)
-    inside = view.mask[py, px]
+    px = np.clip(np.rint(np.nan_to_num(uv[:, 0])), 0, lim[:, 0]).astype(np.int64)
+    py = np.clip(np.rint(np.nan_to_num(uv[:, 1])), 0, lim[:, 1]).astype(np.int64)
+    ok &= ((uv[:, 0] >= -0.5) & (uv[:, 0] <= lim[:, 0] + 0.5)
+           & (uv[:, 1] >= -0.5) & (uv[:, 1] <= lim[:, 1] + 0.5))
+    near = np.empty((len(X), 2))
+    dist = np.empty(len(X), np.float32)
+    inside = np.empty(len(X), bool)
+    for view, a, b in zip(views, cuts[:-1], cuts[1:]):
+        near[a:b], dist[a:b] = view.contour_at(px[a:b], py[a:b])
+        inside[a:b] = view.mask[py[a:b], px[a:b]]
     w = near - uv
     L = row_norms(w)
     ok &= np.isfinite(L) & (dist > tolerance)
@@ -67,12 +96,14 @@ def silhouette_offsets(V, view: View, idx, tolerance: float = 0.75):
     w[~ok] = 0.0
     # back-project v' + w at depth z
     target = np.where(ok[:, None], uv + w, 0.0)
-    Xc0 = cam.to_camera(X)
     with np.errstate(invalid="ignore", divide="ignore"):
         guess = np.where(ok[:, None], Xc0[:, :2] / z[:, None], 0.0)   # v' itself, undistorted
-    xn = undistort_points(target, cam, initial=guess)
-    Xc = np.column_stack([xn * z[:, None], z])
-    Xw = (Xc - cam.t) @ cam.R                                # R^T (Xc - t)
+    Xw = np.empty_like(X)
+    for view, a, b in zip(views, cuts[:-1], cuts[1:]):
+        cam = view.camera
+        xn = undistort_points(target[a:b], cam, initial=guess[a:b])
+        Xc = np.column_stack([xn * z[a:b, None], z[a:b]])
+        Xw[a:b] = (Xc - cam.t) @ cam.R                       # R^T (Xc - t)
     d = np.where(ok[:, None], Xw - X, 0.0)
     return w, d
 
@@ -112,17 +143,22 @@ def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
     cols = np.flatnonzero(act.any(0))          # the views with a force to give
     map_threads(lambda v: v.contour_lookup,
                 [views[c] for c in cols if not views[c].has_cached("contour")])
-    def one_view(c):
-        idx = np.flatnonzero(act[:, c])
-        _, d = silhouette_offsets(V, views[c], idx, tolerance)
-        return idx, np.einsum("ij,ij->i", N[idx], d)[:, None] * N[idx]
-
-    # The views' offsets one after the other on this thread, summed in view order. A view's
-    # work is a few dozen numpy calls on a few hundred contour vertices, held up by the GIL
-    # rather than by arithmetic: on the thread pool the 15 views of the scale capture (14,723
-    # vertices, 220-400 contour vertices per view) took 15.6 ms per call against 10.0 ms here
-    # (median of 30 calls, the same force bit for bit; ad hoc, one iterate's inputs).
-    for c in cols:
-        idx, f = one_view(c)
-        F[idx] += f
+    # The views' offsets together on this thread (:func:`_offsets`), summed in view order. A
+    # view's work is a few dozen numpy calls on a few hundred contour vertices, held up by
+    # the GIL rather than by arithmetic: on the thread pool the 15 views of the scale capture
+    # (14,723 vertices, 220-400 contour vertices per view) took 15.6 ms per call against 10.0
+    # ms one after the other (median of 30 calls, the same force bit for bit; ad hoc, one
+    # iterate's inputs).
+    idxs = [np.flatnonzero(act[:, c]) for c in cols]
+    keep = [j for j, i in enumerate(idxs) if len(i)]
+    if not keep:
+        return F
+    idxs = [idxs[j] for j in keep]
+    _, d = _offsets(V, [views[cols[j]] for j in keep], idxs, tolerance)
+    rows = np.concatenate(idxs)
+    f = np.einsum("ij,ij->i", N[rows], d)[:, None] * N[rows]
+    a = 0
+    for idx in idxs:
+        F[idx] += f[a:a + len(idx)]
+        a += len(idx)
     return F
