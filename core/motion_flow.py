@@ -116,13 +116,8 @@ def _as_points(P, name):
 
 
 def _query(tree, pts, k=1):
-    """cKDTree query, on every CPU (``workers=-1``) from 2,000 points up. The answer does not
-    depend on the workers. Measured on the 2-core benchmark machine against a 12,000-point
-    tree (median of 30): 1,000 points took 1.5 ms on one thread and 1.25 ms on two, 2,000
-    took 2.9 and 2.0 ms, and 15,000 took 20.7 and 11.5 ms. The threshold was 20,000 before,
-    so a 15,000-vertex mesh queried on one thread. The motion flow is the longer side of
-    the frame's :func:`core.threads.run_beside`, so the second core helps it finish."""
-    return tree.query(pts, k=k, workers=-1 if len(pts) >= 2000 else 1)
+    """cKDTree query; threads only for big batches (thread start-up costs ~ms)."""
+    return tree.query(pts, k=k, workers=-1 if len(pts) > 20000 else 1)
 
 
 def point_spacing(X, tree: cKDTree | None = None) -> float:
