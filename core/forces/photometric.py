@@ -12,11 +12,11 @@ Choices (the paper leaves them open):
   (``cv2.remap``) in **RGB**. The same 3D points are sampled in every camera, so the patches
   correspond point for point, foreshortening included. Luminance alone would sample a third
   of the channels, but it tracked worse: with the tracker fed grey images (ad hoc at
-  82821bb), kimono-full's worst-frame drift was 1.04 % against 0.89 % (docs/method.md). A patch twice as wide reaches
-  farther but places less precisely: tracked with spacing 1.0 (the patches of t+1 and the
-  references alike), kimono-full's worst-frame drift went from 1.01 to 1.14 % and
-  crossing-full's from 0.92 to 1.37 % (ad hoc at commit 318d097 on an AMD EPYC host, from the
-  report's unjittered frame-0 meshes). The tangent frame is
+  82821bb), kimono-full's worst-frame drift was 1.04 % against 0.89 % (docs/method.md). A
+  patch twice as wide reaches farther but places less precisely: tracked with spacing 1.0
+  (the patches of t+1 and the references alike), kimono-full's worst-frame drift went from
+  1.01 to 1.14 % and crossing-full's from 0.92 to 1.37 % (ad hoc at commit 318d097 on an AMD
+  EPYC host, from the report's unjittered frame-0 meshes). The tangent frame is
   ``t1 = normalise(n x a)``, ``t2 = n x t1`` with ``a`` the world x axis (y if ``n`` is nearly
   parallel to x); its rotation about ``n`` does not matter among the cameras of one frame,
   which share it. Between ``t`` and ``t+1`` it does where the surface turns about its normal

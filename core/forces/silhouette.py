@@ -60,8 +60,7 @@ def _offsets(V, views, idxs, tolerance):
     is done view by view; the element-wise arithmetic between runs once over all the views'
     rows. Each row gets the same operations as in a view of its own, so the result is the
     same bit for bit. A view's own share is a few hundred contour vertices, where numpy's
-    per-call cost is most of the work: on the scale capture (15 views, 14,723 vertices) one
-    evaluation took 10.7 ms view by view (line profile of a tracked frame)."""
+    per-call cost is most of the work (see :func:`silhouette_force`)."""
     X = V[np.concatenate(idxs)] if len(idxs) > 1 else V[idxs[0]]
     n_rows = [len(i) for i in idxs]
     cuts = np.cumsum([0] + n_rows)
@@ -143,16 +142,25 @@ def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
     cols = np.flatnonzero(act.any(0))          # the views with a force to give
     map_threads(lambda v: v.contour_lookup,
                 [views[c] for c in cols if not views[c].has_cached("contour")])
-    # The views' offsets together on this thread (:func:`_offsets`), summed in view order. A
-    # view's work is a few dozen numpy calls on a few hundred contour vertices, held up by
-    # the GIL rather than by arithmetic: on the thread pool the 15 views of the scale capture
-    # (14,723 vertices, 220-400 contour vertices per view) took 15.6 ms per call against 10.0
-    # ms one after the other (median of 30 calls, the same force bit for bit; ad hoc, one
-    # iterate's inputs).
-    idxs = [np.flatnonzero(act[:, c]) for c in cols]
-    keep = [j for j, i in enumerate(idxs) if len(i)]
-    if not keep:
+    # The views' offsets on this thread, their element-wise arithmetic in one pass over all
+    # their rows (:func:`_offsets`), summed in view order. A view's work is a few dozen numpy
+    # calls on a few hundred contour vertices, held up by per-call costs and the GIL rather
+    # than by arithmetic: on the thread pool the 15 views of the scale capture (14,723
+    # vertices, 220-400 contour vertices per view) took 15.6 ms per call against 10.0 ms one
+    # after the other, and one after the other 7.5 to 10.0 ms against 5.0 to 5.9 ms in one
+    # pass (medians of 30 calls, five alternating rounds; the same force bit for bit; ad hoc,
+    # one iterate's inputs).
+    if not len(cols):
         return F
+    idxs = [np.flatnonzero(act[:, c]) for c in cols]
+    _, d = _offsets(V, [views[c] for c in cols], idxs, tolerance)
+    rows = np.concatenate(idxs)
+    f = np.einsum("ij,ij->i", N[rows], d)[:, None] * N[rows]
+    a = 0
+    for idx in idxs:
+        F[idx] += f[a:a + len(idx)]
+        a += len(idx)
+    return F
     idxs = [idxs[j] for j in keep]
     _, d = _offsets(V, [views[cols[j]] for j in keep], idxs, tolerance)
     rows = np.concatenate(idxs)
