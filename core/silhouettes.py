@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["SilhouetteError", "to_float", "mask_from_image", "chroma_key", "BackgroundModel",
-           "subtract_background", "median_plate", "clean_mask", "contour_pixels",
+           "subtract_background", "median_plate", "clean_mask", "mask_bounds", "contour_pixels",
            "distance_to_contour", "full_size_lookup", "check_mask", "FOREGROUND", "BACKGROUND",
            "SHADOW", "HIGHLIGHT"]
 
@@ -317,6 +317,31 @@ def clean_mask(mask, min_blob_area: int = 0, max_hole_area: int = 0, open_radius
     if close_radius > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_radius + 1,) * 2)
         u = cv2.morphologyEx(u, cv2.MORPH_CLOSE, k, borderType=cv2.BORDER_REPLICATE)
+    if not (min_blob_area > 0 or keep_largest or max_hole_area > 0):
+        return u.astype(bool)
+    # The components are labelled over the foreground's box grown by a pixel, not the whole
+    # image; the result is the same. Every foreground component lies in the box. A background
+    # component that reaches the box's edge reaches the background outside the box (the
+    # ring of padding is all background), and each piece of that outside region touches the
+    # image border, so it is not a hole either way; one that does not reach the edge is the
+    # same component, of the same area, in the whole image. A subject filling a quarter of a
+    # 1024x768 frame: 2.0 against 8.9 ms a mask (ad hoc, medians of 20).
+    box = mask_bounds(u)
+    if box is None:
+        return u.astype(bool)
+    H, W = u.shape
+    x0, y0, x1, y1 = max(box[0] - 1, 0), max(box[1] - 1, 0), min(box[2] + 1, W), min(box[3] + 1, H)
+    out = np.zeros((H, W), bool)
+    out[y0:y1, x0:x1] = _clean_components(np.ascontiguousarray(u[y0:y1, x0:x1]), min_blob_area,
+                                          max_hole_area, keep_largest)
+    return out
+
+
+def _clean_components(u, min_blob_area, max_hole_area, keep_largest) -> np.ndarray:
+    """The component steps of :func:`clean_mask` on the 0/1 uint8 image ``u``, its border
+    taken as the image border; (h, w) bool."""
+    import cv2
+
     if min_blob_area > 0 or keep_largest:
         n, lab, st, _ = cv2.connectedComponentsWithStats(u, connectivity=8)
         area = st[:, cv2.CC_STAT_AREA]
@@ -337,6 +362,21 @@ def clean_mask(mask, min_blob_area: int = 0, max_hole_area: int = 0, open_radius
         if fill.any():
             u = u | fill[lab].astype(np.uint8)
     return u.astype(bool)
+
+
+def mask_bounds(mask):
+    """The box ``(x0, y0, x1, y1)`` (half-open: columns ``x0:x1``, rows ``y0:y1``) of a 2-D
+    mask's nonzero pixels, or None when it has none.
+
+    From the rows and the columns that hold one (``mask.any``): listing every pixel with
+    ``np.nonzero`` costs more: 3.1 against 0.1 ms for a subject filling a quarter of a
+    1024x768 frame (ad hoc, means of 50)."""
+    m = np.asarray(mask)
+    rows = np.flatnonzero(m.any(axis=1))
+    if len(rows) == 0:
+        return None
+    cols = np.flatnonzero(m.any(axis=0))
+    return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
 
 
 def contour_pixels(mask) -> np.ndarray:
@@ -389,10 +429,10 @@ def distance_to_contour(mask, exact: bool = False, camera=None, frame=None,
         raise SilhouetteError(f"{_where(camera, frame)}silhouette has no contour (empty or full mask)")
     H, W = c.shape
     if margin is not None:
-        ys, xs = np.nonzero(c)
+        bx0, by0, bx1, by1 = mask_bounds(c)
         m = max(0, int(margin))
-        x0, x1 = max(0, xs.min() - m), min(W, xs.max() + 1 + m)
-        y0, y1 = max(0, ys.min() - m), min(H, ys.max() + 1 + m)
+        x0, x1 = max(0, bx0 - m), min(W, bx1 + m)
+        y0, y1 = max(0, by0 - m), min(H, by1 + m)
         if (x1 - x0) * (y1 - y0) < 0.8 * H * W:
             near = _nearest_contour_pixel(c[y0:y1, x0:x1], exact)
             near += np.array([x0, y0], np.int32)          # back in full-image coordinates

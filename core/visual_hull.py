@@ -54,6 +54,7 @@ from scipy.sparse.csgraph import connected_components
 from .capture import Camera, Rig
 from .marching_cubes import marching_tetrahedra
 from .rowops import cross3, row_all, row_norms
+from .silhouettes import mask_bounds
 
 __all__ = ["HullError", "HullVolume", "silhouette_distance", "hull_bounds", "visual_hull",
            "hull_mesh", "visual_hull_mesh"]
@@ -180,11 +181,11 @@ def silhouette_distance(mask, max_distance: float | None = None, crop: bool = Fa
     m = np.asarray(mask, dtype=bool)
     H, W = m.shape
     x0, y0, x1, y1 = 0, 0, W, H
-    if max_distance is not None and m.any():
-        ys, xs = np.nonzero(m.any(1))[0], np.nonzero(m.any(0))[0]
+    box = mask_bounds(m) if max_distance is not None else None
+    if box is not None:
         g = int(np.ceil(max_distance)) + 2
-        x0, x1 = max(xs[0] - g, 0), min(xs[-1] + g + 1, W)
-        y0, y1 = max(ys[0] - g, 0), min(ys[-1] + g + 1, H)
+        x0, x1 = max(box[0] - g, 0), min(box[2] + g, W)
+        y0, y1 = max(box[1] - g, 0), min(box[3] + g, H)
     c = m[y0:y1, x0:x1].astype(np.uint8)
     din, dout = _exact_distance(c), _exact_distance(1 - c)
     D = np.where(c > 0, din - 0.5, 0.5 - dout).astype(np.float32)

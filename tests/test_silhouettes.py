@@ -115,6 +115,38 @@ def test_median_plate():
         S.median_plate([])
 
 
+def test_clean_mask_on_the_foregrounds_box_is_the_whole_images_clean_up():
+    # clean_mask labels components over the foreground's box grown by a pixel; it must give
+    # what labelling the whole image gives, holes against the image border, cut off by the
+    # box's padding or not, included
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[:60, :80]
+    cases = 0
+    for _ in range(150):
+        m = np.zeros((60, 80), bool)
+        for _ in range(rng.integers(1, 6)):
+            cy, cx, r = rng.integers(-10, 70), rng.integers(-10, 90), rng.integers(2, 25)
+            m |= (yy - cy) ** 2 + (xx - cx) ** 2 < r * r
+        for _ in range(rng.integers(0, 6)):
+            cy, cx, r = rng.integers(0, 60), rng.integers(0, 80), rng.integers(1, 6)
+            m &= ~((yy - cy) ** 2 + (xx - cx) ** 2 < r * r)
+        m ^= rng.random(m.shape) < 0.02
+        if not m.any():
+            continue
+        box = S.mask_bounds(m)
+        ys, xs = np.nonzero(m)
+        assert box == (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+        cases += box != (0, 0, 80, 60)
+        for kw in ({"min_blob_area": 5, "max_hole_area": 30}, {"keep_largest": True,
+                   "max_hole_area": 1000}, {"min_blob_area": 40}, {"max_hole_area": 3}):
+            want = S._clean_components(m.astype(np.uint8), kw.get("min_blob_area", 0),
+                                       kw.get("max_hole_area", 0), kw.get("keep_largest", False))
+            np.testing.assert_array_equal(S.clean_mask(m, **kw), want)
+    assert cases > 50                 # most masks leave a box smaller than the image
+    assert S.mask_bounds(np.zeros((4, 5), bool)) is None
+    assert not S.clean_mask(np.zeros((4, 5), bool), min_blob_area=2, max_hole_area=2).any()
+
+
 def test_clean_mask_speck_and_hole():
     m = np.zeros((30, 30), bool)
     m[5:25, 5:25] = True

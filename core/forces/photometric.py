@@ -377,11 +377,13 @@ def _rgb_derivatives(view: View):
     import cv2
 
     def f():
+        from ..silhouettes import mask_bounds
+
         H, W = view.mask.shape
-        ys, xs = np.nonzero(view.mask)
-        if len(xs):
-            x0, x1 = max(0, xs.min() - _CROP_MARGIN), min(W, xs.max() + 1 + _CROP_MARGIN)
-            y0, y1 = max(0, ys.min() - _CROP_MARGIN), min(H, ys.max() + 1 + _CROP_MARGIN)
+        box = mask_bounds(view.mask)
+        if box is not None:
+            x0, x1 = max(0, box[0] - _CROP_MARGIN), min(W, box[2] + _CROP_MARGIN)
+            y0, y1 = max(0, box[1] - _CROP_MARGIN), min(H, box[3] + _CROP_MARGIN)
         else:
             x0, x1, y0, y1 = 0, W, 0, H
         # one pixel more on each side so the Sobel derivatives at the crop's edge are exact
