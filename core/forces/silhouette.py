@@ -161,12 +161,3 @@ def silhouette_force(V, normals, views: Sequence[View], contour, visible=None,
         F[idx] += f[a:a + len(idx)]
         a += len(idx)
     return F
-    idxs = [idxs[j] for j in keep]
-    _, d = _offsets(V, [views[cols[j]] for j in keep], idxs, tolerance)
-    rows = np.concatenate(idxs)
-    f = np.einsum("ij,ij->i", N[rows], d)[:, None] * N[rows]
-    a = 0
-    for idx in idxs:
-        F[idx] += f[a:a + len(idx)]
-        a += len(idx)
-    return F
