@@ -267,24 +267,25 @@ class TrackerSettings:
     # changed (core.deform.ForceModel); the others keep their last F_e. 0 re-samples every
     # vertex, as the paper's loop does, and is the default. A vertex's patch spans one edge
     # and moves by 0.005 to 0.1 edges between two evaluations late in a frame (median; scale
-    # capture at 14,723 vertices), so most of them are sampled again where they were. With 0.1, 48 % of the
-    # vertex evaluations were made (the rest reused) and F_e's stage took 0.58 s per frame
-    # against 0.98 s (0.05: 62 %, 0.76 s), the frames 0.91 of the time (1.06 with 0.05, the
-    # host's noise; ad hoc at 39b00d1, scale capture, 4 frames three times each, the values
-    # taking turns in one process). Against 39b00d1 (this option at 0) in one process
-    # (tools/compare_commits.py, docs/benchmarks/experiments/compare_39b00d1_move.json):
-    # frames 0.955 of the time at 14,723 vertices and 0.948 at 34,123, F_e's stage 0.72
-    # against 1.09 s and 1.37 against 2.14 s per frame. Tracking,
-    # from the bench's frame-0 meshes (ad hoc at 39b00d1, ./emc bench --captures
-    # sample,kimono,crossing --skip-ablations --skip-variants --skip-issue3 --skip-speed
-    # --set photometric_move=V), worst-frame mean drift (%) of the unjittered start and the
-    # sensitivity section's seeds 1, 2, 3 (and from the ground truth), 0 -> 0.05 -> 0.1:
-    # kimono-full 0.96, 0.88, 0.98, 0.89 (0.88) -> 0.91, 0.87, 0.91, 0.88 (0.92) -> 0.90,
-    # 0.92, 0.92, 0.93 (0.89); crossing-full 0.80, 0.81, 0.83, 0.93 (0.84) -> 0.85, 0.91,
-    # 0.87, 0.79 (0.79) -> 0.79, 0.92, 0.76, 0.88 (0.75), legs apart in all 6 fused frames;
-    # the sample 0.64 -> 0.63 -> 0.62. The minimum IoU stayed 0.954 or more (0.941 at 0.05
-    # from the ground truth, where 0 gave 0.951). The texture error rose with 0.1 on the sample
-    # (179 against 166) and crossing-full (120 against 115), not on kimono-full (319 each).
+    # capture at 14,723 vertices), so most of them are sampled again where they were. With
+    # 0.1, 48 % of the vertex evaluations were made (the rest reused) and F_e's stage took
+    # 0.58 s per frame against 0.98 s (0.05: 62 %, 0.76 s), the frames 0.91 of the time (1.06
+    # with 0.05, the host's noise; ad hoc at 39b00d1, scale capture, 4 frames three times
+    # each, the values taking turns in one process). Against 39b00d1 (this option at 0) in one
+    # process (tools/compare_commits.py,
+    # docs/benchmarks/experiments/compare_39b00d1_move.json): frames 0.955 of the time at
+    # 14,723 vertices and 0.948 at 34,123, F_e's stage 0.72 against 1.09 s and 1.37 against
+    # 2.14 s per frame. Tracking, from the bench's frame-0 meshes (ad hoc at 39b00d1, ./emc
+    # bench --captures sample,kimono,crossing --skip-ablations --skip-variants --skip-issue3
+    # --skip-speed --set photometric_move=V), worst-frame mean drift (%) of the unjittered
+    # start and the sensitivity section's seeds 1, 2, 3 (and from the ground truth), 0 -> 0.05
+    # -> 0.1: kimono-full 0.96, 0.88, 0.98, 0.89 (0.88) -> 0.91, 0.87, 0.91, 0.88 (0.92) ->
+    # 0.90, 0.92, 0.92, 0.93 (0.89); crossing-full 0.80, 0.81, 0.83, 0.93 (0.84) -> 0.85,
+    # 0.91, 0.87, 0.79 (0.79) -> 0.79, 0.92, 0.76, 0.88 (0.75), legs apart in all 6 fused
+    # frames; the sample 0.64 -> 0.63 -> 0.62. The minimum IoU stayed 0.954 or more (0.941 at
+    # 0.05 from the ground truth, where 0 gave 0.951). The texture error rose with 0.1 on the
+    # sample (179 against 166) and crossing-full (120 against 115), not on kimono-full (319
+    # each).
     # The ablations (kimono-full, frames 0-4, AMD EPYC family 25 host at 9507e58) settle it:
     # with 0.1 the full model's texture error was 306.2 against 298.9 with Eq. (14) off, so
     # the paper's (14) claim did not reproduce; with 0 it is 286.0 against 316.6, and it does

@@ -96,6 +96,7 @@ from typing import Sequence
 import numpy as np
 
 from ..rowops import cross3, divide_rows, row_all, row_any, row_norms, scale_rows
+from ..silhouettes import mask_bounds
 from ..threads import map_threads, worker_count
 from . import ForceInputError, View
 
@@ -377,8 +378,6 @@ def _rgb_derivatives(view: View):
     import cv2
 
     def f():
-        from ..silhouettes import mask_bounds
-
         H, W = view.mask.shape
         box = mask_bounds(view.mask)
         if box is not None:
